@@ -66,7 +66,15 @@ import optax
 import common
 import selmo_mjx  # snapshot bank format (load_bank), the snapshot policy network, shared math
 # The same formulas as SelMo's (one implementation, tested in tests/test_selmo.py).
-from selmo_mjx import gaussian_kl, normalize_obs, retrace_targets  # noqa: E402
+from selmo_mjx import (  # noqa: E402
+    clip_duals,
+    dual_value,
+    e_step_weights_and_temperature_loss,
+    gaussian_kl,
+    kl_penalty_and_dual_loss,
+    normalize_obs,
+    retrace_targets,
+)
 
 
 # =============================================================================================
@@ -473,30 +481,6 @@ def init_duals(args: Args, act_size: int) -> Duals:
                  f(args.init_log_temperature, 1))
 
 
-_EPS = 1e-8
-_MIN_LOG_DUAL = -18.0
-
-
-def _dual(x):
-    return jax.nn.softplus(x) + _EPS
-
-
-def e_step(q_values, epsilon: float, temperature):
-    """Weights softmax_N(Q / eta) ([N, S]) and the temperature dual loss
-    eta * (epsilon + mean_S log mean_N exp(Q / eta))."""
-    tempered = jax.lax.stop_gradient(q_values) / temperature
-    weights = jax.lax.stop_gradient(jax.nn.softmax(tempered, axis=0))
-    log_mean_exp = jax.scipy.special.logsumexp(tempered, axis=0) - jnp.log(q_values.shape[0])
-    return weights, jnp.squeeze(temperature * (epsilon + jnp.mean(log_mean_exp)))
-
-
-def kl_constraint(kl, alpha, epsilon: float):
-    """(alpha-weighted KL for the policy, alpha fixed; dual loss for alpha, KL fixed); kl [S, ...]."""
-    mean_kl = jnp.mean(kl, axis=0)
-    return (jnp.sum(jax.lax.stop_gradient(alpha) * mean_kl),
-            jnp.sum(alpha * (epsilon - jax.lax.stop_gradient(mean_kl))))
-
-
 def rhpo_policy_loss(duals: Duals, online_logits, target_logits, o_mean, o_std, t_mean, t_std,
                      skill_means, skill_stds, actions, q_values, args: Args):
     """RHPO M-step + duals on S states.
@@ -504,12 +488,12 @@ def rhpo_policy_loss(duals: Duals, online_logits, target_logits, o_mean, o_std, 
     logits [S, C]; o_*/t_* the trainable component online/target [S, D]; skill_* the frozen
     components [S, K, D] or None; actions from the target mixture [N, S, D]; q_values [N, S].
     """
-    temperature = _dual(duals.log_temperature)
-    weights, loss_temperature = e_step(q_values, args.epsilon, temperature)
+    temperature = dual_value(duals.log_temperature)
+    weights, loss_temperature = e_step_weights_and_temperature_loss(q_values, args.epsilon, temperature)
     kl_nonparam = jnp.sum(weights * jnp.log(q_values.shape[0] * weights + 1e-8), axis=0)
     if args.action_penalization:
         cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)
-        pen_w, pen_loss = e_step(cost, args.epsilon_penalty, _dual(duals.log_penalty_temperature))
+        pen_w, pen_loss = e_step_weights_and_temperature_loss(cost, args.epsilon_penalty, dual_value(duals.log_penalty_temperature))
         weights, loss_temperature = weights + pen_w, loss_temperature + pen_loss
 
     skill_lp = None
@@ -533,11 +517,11 @@ def rhpo_policy_loss(duals: Duals, online_logits, target_logits, o_mean, o_std, 
     kl_cat = jnp.sum(jnp.exp(log_w_t) * (log_w_t - log_w_o), axis=-1, keepdims=True)  # [S, 1]
     kl_mean = gaussian_kl(t_mean, t_std, o_mean, t_std)  # [S, D]
     kl_std = gaussian_kl(t_mean, t_std, t_mean, o_std)
-    alpha_cat, alpha_mean, alpha_std = (_dual(duals.log_alpha_categorical), _dual(duals.log_alpha_mean),
-                                        _dual(duals.log_alpha_stddev))
-    l_kl_cat, l_alpha_cat = kl_constraint(kl_cat, alpha_cat, args.epsilon_categorical)
-    l_kl_mean, l_alpha_mean = kl_constraint(kl_mean, alpha_mean, args.epsilon_mean)
-    l_kl_std, l_alpha_std = kl_constraint(kl_std, alpha_std, args.epsilon_stddev)
+    alpha_cat, alpha_mean, alpha_std = (dual_value(duals.log_alpha_categorical), dual_value(duals.log_alpha_mean),
+                                        dual_value(duals.log_alpha_stddev))
+    l_kl_cat, l_alpha_cat = kl_penalty_and_dual_loss(kl_cat, alpha_cat, args.epsilon_categorical)
+    l_kl_mean, l_alpha_mean = kl_penalty_and_dual_loss(kl_mean, alpha_mean, args.epsilon_mean)
+    l_kl_std, l_alpha_std = kl_penalty_and_dual_loss(kl_std, alpha_std, args.epsilon_stddev)
     loss = (loss_cat + loss_mean + loss_std + l_kl_cat + l_kl_mean + l_kl_std
             + l_alpha_cat + l_alpha_mean + l_alpha_std + loss_temperature)
     w = jnp.exp(log_w_o)
@@ -703,7 +687,7 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
             up, critic_opt = critic_tx.update(g_q, ts.critic_opt, ts.critic_params)
             critic_params = optax.apply_updates(ts.critic_params, up)
             up, dual_opt = dual_tx.update(g_dual, ts.dual_opt, ts.duals)
-            duals = jax.tree.map(lambda x: jnp.maximum(x, _MIN_LOG_DUAL), optax.apply_updates(ts.duals, up))
+            duals = clip_duals(optax.apply_updates(ts.duals, up))
             steps = ts.learner_steps + 1
             return ts._replace(
                 params=params, critic_params=critic_params, duals=duals, policy_opt=policy_opt,

@@ -458,7 +458,8 @@ _MPO_EPS = 1e-8
 _MIN_LOG_DUAL = -18.0
 
 
-def _dual(x):
+def dual_value(x):
+    """A dual variable (temperature or KL multiplier) from its unconstrained parameter."""
     return jax.nn.softplus(x) + _MPO_EPS
 
 
@@ -488,14 +489,14 @@ def mpo_loss(duals: Duals, online_mean, online_std, target_mean, target_std, act
     The online policy is split into N(online_mean, target_std) (trained by the mean-KL) and
     N(target_mean, online_std) (trained by the stddev-KL), each fitted to the E-step weights.
     """
-    temperature = _dual(duals.log_temperature)
-    alpha_mean, alpha_std = _dual(duals.log_alpha_mean), _dual(duals.log_alpha_stddev)
+    temperature = dual_value(duals.log_temperature)
+    alpha_mean, alpha_std = dual_value(duals.log_alpha_mean), dual_value(duals.log_alpha_stddev)
     weights, loss_temperature = e_step_weights_and_temperature_loss(q_values, args.epsilon, temperature)
     kl_q = jnp.sum(weights * jnp.log(q_values.shape[0] * weights + 1e-8), axis=0)  # diagnostics
     if args.action_penalization:
         # MO-MPO: a second objective, -|a - clip(a)|, with its own temperature, weights added.
         cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)
-        pen_w, pen_loss = e_step_weights_and_temperature_loss(cost, args.epsilon_penalty, _dual(duals.log_penalty_temperature))
+        pen_w, pen_loss = e_step_weights_and_temperature_loss(cost, args.epsilon_penalty, dual_value(duals.log_penalty_temperature))
         weights = weights + pen_w
         loss_temperature = loss_temperature + pen_loss
 

@@ -52,7 +52,7 @@ def test_e_step_weights_and_temperature_dual_by_hand():
     assert kl > 0.1  # so a small epsilon must raise the temperature ...
     for epsilon, direction in [(0.01, +1), (2.0, -1)]:  # ... and a large one lower it
         params = S.Duals(jnp.array([log_temp]), jnp.zeros(2), jnp.zeros(2), jnp.zeros(1))
-        g = jax.grad(lambda d: S.e_step_weights_and_temperature_loss(jnp.asarray(q), epsilon, S._dual(d.log_temperature))[1])(params)
+        g = jax.grad(lambda d: S.e_step_weights_and_temperature_loss(jnp.asarray(q), epsilon, S.dual_value(d.log_temperature))[1])(params)
         new = params.log_temperature - 0.1 * g.log_temperature
         assert np.sign(float(new[0] - log_temp)) == direction
 
