@@ -862,12 +862,11 @@ def make_learner(args: Args, env) -> Learner:
         up, dual_opt = dual_tx.update(g_dual, ts.dual_opt, ts.duals)
         duals = clip_duals(optax.apply_updates(ts.duals, up))
         steps = ts.policy_steps + 1
-        sync = steps % args.target_update_period == 0
-        pick = lambda new, old: jax.tree.map(lambda n, o: jnp.where(sync, n, o), new, old)
+        period = args.target_update_period
         ts = ts._replace(policy_params=policy_params, critic_params=critic_params, duals=duals,
                          policy_opt=policy_opt, critic_opt=critic_opt, dual_opt=dual_opt,
-                         target_policy_params=pick(policy_params, ts.target_policy_params),
-                         target_critic_params=pick(critic_params, ts.target_critic_params),
+                         target_policy_params=optax.periodic_update(policy_params, ts.target_policy_params, steps, period),
+                         target_critic_params=optax.periodic_update(critic_params, ts.target_critic_params, steps, period),
                          policy_steps=steps)
         return ts, stats
 
