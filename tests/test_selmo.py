@@ -267,6 +267,21 @@ def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
     np.testing.assert_allclose(new["reward"], np.tanh(10.0 * np.asarray(sq).mean(-1)), rtol=1e-5, atol=1e-6)
     assert not np.allclose(jax.tree.leaves(ts2.model_params)[0], jax.tree.leaves(before)[0])
 
+    # The target networks are a hard copy of the online ones at every target_update_period-th
+    # policy step, and stay frozen in between.
+    period = args.target_update_period
+    policy_step = jax.jit(learner.policy_step)
+    ts3 = ts._replace(policy_steps=jnp.asarray(period - 2, ts.policy_steps.dtype))
+    for step in (period - 1, period):
+        prev = ts3
+        ts3, (ok, _) = policy_step(ts3, jax.random.PRNGKey(step))
+        assert bool(ok) and int(ts3.policy_steps) == step
+        for online, target, old_target in ((ts3.policy_params, ts3.target_policy_params, prev.target_policy_params),
+                                           (ts3.critic_params, ts3.target_critic_params, prev.target_critic_params)):
+            expected = online if step % period == 0 else old_target
+            jax.tree.map(np.testing.assert_array_equal, target, expected)
+            assert not np.array_equal(jax.tree.leaves(online)[0], jax.tree.leaves(old_target)[0])
+
 
 def _read_scalar_tags(run_dir):
     """Scalar tags in the TensorBoard event files (TFRecord framing, tensorboardX protos)."""
