@@ -178,7 +178,7 @@ class Args:
     eval_episodes: int = 20
     """Rollouts per evaluation, policy mean, full episodes."""
     checkpoint_every: int = 100
-    """Iterations between checkpoints (full state incl. replay; also at the end)."""
+    """Iterations between checkpoints (full state incl. replay; 0: only at the end)."""
 
 
 # ================================================================================================
@@ -788,10 +788,13 @@ def train(args: Args) -> str:
         run_dir = args.resume
     else:
         run_dir = os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
-        os.makedirs(run_dir, exist_ok=False)
         meta = None
     if args.traj_len < 1 or args.schedule_period < 1 or args.num_envs > args.replay_size:
         raise ValueError("need traj_len >= 1, schedule_period >= 1 and num_envs <= replay_size")
+    if args.checkpoint_every < 0:
+        raise ValueError(f"--checkpoint-every must be >= 0 (0: only at the end), got {args.checkpoint_every}")
+    if meta is None:  # only once the flags are known to be good
+        os.makedirs(run_dir, exist_ok=False)
 
     fns = build(graph_key(args))
     spec, k = fns["spec"], fns["learner_steps"]
@@ -876,7 +879,7 @@ def train(args: Args) -> str:
             last_eval = env_steps
             common.write_learning_curve_csv(os.path.join(run_dir, common.LEARNING_CURVE_CSV), rows)
             writer.add_scalar(f"eval/{args.task}_return_std", row["eval_return_std"], env_steps)
-        if it % args.checkpoint_every == 0 or it == total_iters:
+        if (args.checkpoint_every and it % args.checkpoint_every == 0) or it == total_iters:
             checkpoint()
     bar.close()
     writer.close()

@@ -206,7 +206,8 @@ def test_smoke_run_writes_learning_curve_csv(full_run):
 
 def test_resume_equals_uninterrupted(full_run, tmp_path):
     args, full_dir = full_run
-    first = sx.train(_tiny(tmp_path, exp_name="part", total_env_steps=20))
+    # checkpoint_every=0: this first part checkpoints only at its end, which resume starts from
+    first = sx.train(_tiny(tmp_path, exp_name="part", total_env_steps=20, checkpoint_every=0))
     resumed = sx.train(dataclasses.replace(sx.Args(), resume=first, total_env_steps=40))
     assert resumed == first
     a, meta_a = _state(full_dir, args)
@@ -224,3 +225,9 @@ def test_resume_equals_uninterrupted(full_run, tmp_path):
         f.truncate(os.path.getsize(path) // 2)
     with pytest.raises(SystemExit, match="is damaged"):
         sx.main(["--resume", resumed])
+
+
+def test_negative_checkpoint_period_is_refused_before_a_run_dir_is_made(tmp_path):
+    with pytest.raises(SystemExit, match=r"--checkpoint-every must be >= 0 \(0: only at the end\), got -1"):
+        sx.main(["--checkpoint-every", "-1", "--run-root", str(tmp_path)])
+    assert os.listdir(tmp_path) == []
