@@ -663,6 +663,15 @@ def write_video(path: str | os.PathLike, frames: Sequence[np.ndarray], fps: floa
                 writer.close()
 
 
+def require_video_writer() -> None:
+    """Fail before training, not after it, when the mp4 writer that --capture-video needs is missing."""
+    try:
+        import imageio_ffmpeg  # noqa: F401  (imageio's FFMPEG plugin)
+    except ImportError:
+        raise ValueError("--capture-video needs the imageio-ffmpeg package: pip install imageio-ffmpeg "
+                         "(a dependency in pyproject.toml), or leave --capture-video off") from None
+
+
 def montage(
     frame_lists: Sequence[Sequence[np.ndarray]],
     labels: Sequence[str] | None = None,
@@ -736,6 +745,34 @@ def select_snapshots(
             seen.add(i)
             unique.append((i, label))
     return unique
+
+
+# ---------------------------------------------------------------------------------------------
+# TensorBoard scalars, read back without TensorBoard
+# ---------------------------------------------------------------------------------------------
+def read_scalars(run_dir: str | os.PathLike, prefixes: Sequence[str] = ()) -> dict[str, dict[str, list]]:
+    """{tag: {"steps": [...], "values": [...]}} of the scalars in a run's event files, in write
+    order, for tags starting with one of `prefixes` (all if empty). Reads the TFRecord framing with
+    tensorboardX's protos, so it needs no TensorBoard install."""
+    import glob
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    out: dict[str, dict[str, list]] = {}
+    for path in sorted(glob.glob(os.path.join(run_dir, "events.out.tfevents.*"))):
+        data = Path(path).read_bytes()
+        pos = 0
+        while pos + 12 <= len(data):  # record: u64 length, u32 crc, payload, u32 crc
+            (n,) = struct.unpack("<Q", data[pos:pos + 8])
+            event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
+            for v in event.summary.value:
+                if v.HasField("simple_value") and (not prefixes or v.tag.startswith(tuple(prefixes))):
+                    series = out.setdefault(v.tag, {"steps": [], "values": []})
+                    series["steps"].append(int(event.step))
+                    series["values"].append(float(v.simple_value))
+            pos += 12 + n + 4
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

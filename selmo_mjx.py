@@ -53,9 +53,7 @@ import dataclasses
 import functools
 import hashlib
 import json
-import shutil
 import subprocess
-import sys
 import time
 from typing import Any, NamedTuple, Optional, Sequence
 
@@ -668,8 +666,6 @@ def _masked_mean(stats: dict, ok):
 
 def make_learner(args: Args, env) -> Learner:
     """Build init and the one-iteration function for `env` (already episode-limited)."""
-    import envs  # the env package is only needed to train
-
     train_env = envs.wrap_for_training(env)
     obs_size, act_size = env.observation_size, env.action_size
     low, high = (jnp.asarray(b, jnp.float32) for b in env.observation_bounds)
@@ -969,8 +965,6 @@ def get_learner(args: Args):
 
 
 def make_env(args: Args):
-    import envs
-
     overrides = {} if args.episode_length is None else {"episode_length": args.episode_length}
     return envs.make(args.env, **overrides)
 
@@ -1451,6 +1445,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     if args.capture_video and "MUJOCO_GL" not in os.environ:
         os.environ["MUJOCO_GL"] = "egl"  # headless rendering; must precede the first mujoco import
     try:
+        if args.capture_video:
+            common.require_video_writer()
         if args.evaluate is not None:
             validate_args(args)
             evaluate_run(args.evaluate, args)

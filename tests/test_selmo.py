@@ -8,7 +8,6 @@ import dataclasses
 import glob
 import json
 import os
-import struct
 import subprocess
 import sys
 
@@ -18,6 +17,7 @@ import numpy as np
 import optax
 import pytest
 
+import common
 import selmo_mjx as S
 
 TINY = dict(env="op3", episode_length=20, num_envs=4, traj_len=10, model_replay_size=64, policy_replay_size=64,
@@ -284,20 +284,7 @@ def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
 
 
 def _read_scalar_tags(run_dir):
-    """Scalar tags in the TensorBoard event files (TFRecord framing, tensorboardX protos)."""
-    from tensorboardX.proto import event_pb2
-
-    tags = set()
-    for path in glob.glob(os.path.join(run_dir, "events.out.tfevents.*")):
-        with open(path, "rb") as f:
-            data = f.read()
-        pos = 0
-        while pos + 12 <= len(data):
-            (n,) = struct.unpack("<Q", data[pos:pos + 8])
-            ev = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
-            tags.update(v.tag for v in ev.summary.value)
-            pos += 12 + n + 4
-    return tags
+    return set(common.read_scalars(run_dir))
 
 
 def _final_state(run_dir, learner):
@@ -447,6 +434,13 @@ def test_bad_input_is_one_clear_line(tmp_path):
     with pytest.raises(SystemExit, match="no config.json"):
         S.main(["--resume", str(tmp_path)])
     assert S.learner_steps(S.Args()) == (512, 512)  # default ratio: 1024 envs * 32 / 64
+
+
+def test_capture_video_without_the_mp4_writer_fails_before_training(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # as if not installed: import raises
+    with pytest.raises(SystemExit, match="--capture-video needs the imageio-ffmpeg package"):
+        S.main(["--capture-video", "--run-root", str(tmp_path)])
+    assert os.listdir(tmp_path) == []  # refused before a run directory was made
 
 
 def test_jaco_smoke_run(tmp_path):
