@@ -724,8 +724,6 @@ _BUILT: dict = {}
 
 
 def _build(args: Args, spec: Spec):
-    import envs
-
     env = make_env(args)
     if args.task not in env.task_names:
         raise ValueError(f"unknown task {args.task!r} for env {args.env!r}; its tasks: {env.task_names}")
@@ -799,8 +797,6 @@ def _build(args: Args, spec: Spec):
 
 
 def make_env(args: Args):
-    import envs
-
     overrides = {} if args.episode_length is None else {"episode_length": args.episode_length}
     return envs.make(args.env, **overrides)
 

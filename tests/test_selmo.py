@@ -240,6 +240,9 @@ def tiny(tmp_path_factory):
 def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
     args, env, learner = tiny
     ts = jax.device_put(learner.init(jax.random.PRNGKey(0)), jax.devices()[0])  # as train() does
+    # staggered time limits: each actor's first episode starts at a random step of the 20
+    first = np.asarray(ts.env_state.info["steps"])
+    assert np.all((0 <= first) & (first < args.episode_length)) and len(set(first.tolist())) > 1, first
     run = learner.iteration.lower(ts).compile()
     ts, m1 = run(ts)  # 4 trajectories < batch 8: collect only
     assert float(m1["perf/model_updates"]) == 0 and float(m1["perf/policy_updates"]) == 0
@@ -268,17 +271,16 @@ def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
     assert not np.allclose(jax.tree.leaves(ts2.model_params)[0], jax.tree.leaves(before)[0])
 
     # The target networks are a hard copy of the online ones at every target_update_period-th
-    # policy step, and stay frozen in between.
+    # policy step, and stay frozen in between. One iteration takes 2 policy steps; it reuses the
+    # compiled `run` (which donates its input, hence the copies).
     period = args.target_update_period
-    policy_step = jax.jit(learner.policy_step)
-    ts3 = ts._replace(policy_steps=jnp.asarray(period - 2, ts.policy_steps.dtype))
-    for step in (period - 1, period):
-        prev = ts3
-        ts3, (ok, _) = policy_step(ts3, jax.random.PRNGKey(step))
-        assert bool(ok) and int(ts3.policy_steps) == step
-        for online, target, old_target in ((ts3.policy_params, ts3.target_policy_params, prev.target_policy_params),
-                                           (ts3.critic_params, ts3.target_critic_params, prev.target_critic_params)):
-            expected = online if step % period == 0 else old_target
+    for start in (period - 3, period - 2):
+        before = jax.tree.map(jnp.copy, ts._replace(policy_steps=jnp.asarray(start, ts.policy_steps.dtype)))
+        after, m = run(jax.tree.map(jnp.copy, before))
+        assert float(m["perf/policy_updates"]) == 2 and int(after.policy_steps) == start + 2
+        for online, target, old_target in ((after.policy_params, after.target_policy_params, before.target_policy_params),
+                                           (after.critic_params, after.target_critic_params, before.target_critic_params)):
+            expected = online if start + 2 == period else old_target
             jax.tree.map(np.testing.assert_array_equal, target, expected)
             assert not np.array_equal(jax.tree.leaves(online)[0], jax.tree.leaves(old_target)[0])
 
