@@ -793,7 +793,7 @@ def train(args: Args) -> str:
         raise ValueError("need traj_len >= 1, schedule_period >= 1 and num_envs <= replay_size")
     if args.checkpoint_every < 0:
         raise ValueError(f"--checkpoint-every must be >= 0 (0: only at the end), got {args.checkpoint_every}")
-    if meta is None:  # only once the flags are known to be good
+    if not args.resume:  # only once the flags are known to be good
         os.makedirs(run_dir, exist_ok=False)
 
     fns = build(graph_key(args))

@@ -8,14 +8,13 @@ One row per tag; left column against completed training episodes, right column a
 
 import dataclasses
 import os
+import sys
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import tyro  # noqa: E402
-
-import sys  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from common import read_scalars  # noqa: E402
@@ -32,7 +31,7 @@ class Args:
 
 
 def main(a: Args) -> None:
-    s = read_scalars(a.run_dir, ("charts/", "task/", "curiosity/", "losses/", "perf/"))
+    s = read_scalars(a.run_dir)
     missing = [t for t in a.tags if t not in s]
     if missing:
         raise SystemExit(f"plot_training.py: error: {missing} not in {a.run_dir}; it has {sorted(s)}")

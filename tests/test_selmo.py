@@ -285,10 +285,6 @@ def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
             assert not np.array_equal(jax.tree.leaves(online)[0], jax.tree.leaves(old_target)[0])
 
 
-def _read_scalar_tags(run_dir):
-    return set(common.read_scalars(run_dir))
-
-
 def _final_state(run_dir, learner):
     return S.restore_checkpoint(run_dir, learner.init(jax.random.PRNGKey(0)))
 
@@ -302,7 +298,7 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, tmp_path):
     S.train(S.Args(resume=part, max_iterations=4), progress=False)
 
     # Smoke: checkpoint, TensorBoard scalars, a bank whose snapshots run under vmap.
-    tags = _read_scalar_tags(full)
+    tags = set(common.read_scalars(full))
     for tag in ("losses/model_loss", "losses/critic_loss", "curiosity/reward_mean", "mpo/temperature",
                 "charts/episodes", "charts/episode_length", "perf/env_steps_per_s", "perf/updates_per_s",
                 "task/walk_forward_return", "task/walk_backward_return", "timeline/walk_forward_return"):
@@ -326,7 +322,6 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, tmp_path):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
 
     # --evaluate: every snapshot on every task into timeline.csv/png; a video of one snapshot.
-    import common
     import imageio.v3 as iio
 
     S.main(["--evaluate", full, "--eval-rollouts", "2", "--eval-snapshot-chunk", "1", "--capture-video",
@@ -454,7 +449,7 @@ def test_jaco_smoke_run(tmp_path):
     assert acts.shape == (len(bank), 2, 9)
     with pytest.raises(S.BankError, match="not 'op3'"):
         S.load_bank(os.path.join(run, "bank"), expected_env="op3")
-    assert "task/lift_red_return" in _read_scalar_tags(run)
+    assert "task/lift_red_return" in common.read_scalars(run)
     assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["2", "3"]  # every 2 + the end
 
 
