@@ -136,6 +136,11 @@ class Args:
     each inserted trajectory is drawn ~this many times (the cap n_max)."""
     policy_steps_ratio: float = 1.0
     """Policy steps per model step (policy steps per iteration = this * K)."""
+    interleave_learner_steps: bool = False
+    """Run the iteration's model and policy steps as pairs (model step, then policy step) in ONE
+    scan, as the paper's concurrent learners would, instead of K model steps followed by K policy
+    steps: half the loop trips. Policy steps then also sample D_pi items labelled earlier in the
+    same iteration. Unequal counts run the surplus after the pairs."""
 
     # -- world model --
     model_lr: float = 3e-4
@@ -894,12 +899,35 @@ def make_learner(args: Args, env) -> Learner:
         return ts, (ok, stats)
 
     # -- one iteration --------------------------------------------------------------------------
+    def learn(ts: TrainState, model_keys, policy_keys):
+        """All model and policy steps of an iteration; returns ts, (ok, stats) of each kind."""
+        if not args.interleave_learner_steps:
+            ts, model_out = jax.lax.scan(model_step, ts, model_keys)
+            ts, policy_out = jax.lax.scan(policy_step, ts, policy_keys)
+            return ts, model_out, policy_out
+
+        def pair(ts, keys):
+            ts, model_out = model_step(ts, keys[0])
+            ts, policy_out = policy_step(ts, keys[1])
+            return ts, (model_out, policy_out)
+
+        n = min(k_model, k_policy)
+        ts, (model_out, policy_out) = jax.lax.scan(pair, ts, (model_keys[:n], policy_keys[:n]))
+        concat = lambda a, b: jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, b)
+        if k_model > n:
+            ts, rest = jax.lax.scan(model_step, ts, model_keys[n:])
+            model_out = concat(model_out, rest)
+        if k_policy > n:
+            ts, rest = jax.lax.scan(policy_step, ts, policy_keys[n:])
+            policy_out = concat(policy_out, rest)
+        return ts, model_out, policy_out
+
     def iteration(ts: TrainState):
         ts, traj, fin = collect(ts)
         key, key_insert, key_model, key_policy = jax.random.split(ts.key, 4)
         ts = ts._replace(key=key, model_replay=replay_insert_random(ts.model_replay, traj, local_key(key_insert)))
-        ts, (m_ok, m_stats) = jax.lax.scan(model_step, ts, jax.random.split(key_model, k_model))
-        ts, (p_ok, p_stats) = jax.lax.scan(policy_step, ts, jax.random.split(key_policy, k_policy))
+        ts, (m_ok, m_stats), (p_ok, p_stats) = learn(ts, jax.random.split(key_model, k_model),
+                                                      jax.random.split(key_policy, k_policy))
         metrics = {**_masked_mean(m_stats, m_ok), **_masked_mean(p_stats, p_ok)}
         fin = total(fin)  # episode counts and returns of all devices' actors
         episodes = fin["episodes"]

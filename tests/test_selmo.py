@@ -285,6 +285,23 @@ def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
             assert not np.array_equal(jax.tree.leaves(online)[0], jax.tree.leaves(old_target)[0])
 
 
+def test_interleaved_learner_steps_pair_each_model_step_with_a_policy_step(tmp_path):
+    # K = 2 model steps and 3 policy steps: pairs (model 1, policy 1), (model 2, policy 2), then
+    # the surplus policy step. Policy step 1 runs when D_pi holds ONLY model step 1's 8 labelled
+    # items, so it draws exactly those (sequential steps would draw 8 of 16).
+    args = tiny_args(tmp_path, interleave_learner_steps=True, policy_steps_ratio=1.5)
+    _, learner = S.get_learner(args)
+    ts = jax.device_put(learner.init(jax.random.PRNGKey(0)), jax.devices()[0])
+    run = learner.iteration.lower(ts).compile()
+    ts, _ = run(ts)  # 4 trajectories < batch 8: collect only
+    ts, m = run(ts)
+    assert float(m["perf/model_updates"]) == 2 and float(m["perf/policy_updates"]) == 3
+    assert int(ts.model_steps) == 2 and int(ts.policy_steps) == 3 and int(ts.policy_replay.size) == 16
+    count = np.asarray(ts.policy_replay.count)
+    assert np.all(count[:8] >= 1) and count.sum() == 3 * args.batch_size, count
+    assert np.isfinite(float(m["losses/critic_loss"])) and np.isfinite(float(m["losses/model_loss"]))
+
+
 def _final_state(run_dir, learner):
     return S.restore_checkpoint(run_dir, learner.init(jax.random.PRNGKey(0)))
 
