@@ -422,21 +422,26 @@ class Nets(NamedTuple):
     skills: Any  # (frozen params, raw obs [..., obs]) -> (means, stds) [..., K, D], or None
 
 
+def make_skills(spec: Spec):
+    """The frozen skills' (means, stds) function of Nets.skills, or None without skills."""
+    if not spec.num_skills:
+        return None
+    s_bounds = (jnp.asarray(spec.skill_obs_low, jnp.float32), jnp.asarray(spec.skill_obs_high, jnp.float32))
+
+    def skills(frozen, obs):
+        one = lambda p: selmo_mjx.policy_apply(p, obs, s_bounds, spec.skill_init_scale, spec.skill_min_scale)  # noqa: E731
+        means, stds = jax.vmap(one)(jax.lax.stop_gradient(frozen))  # [K, ..., D]
+        return jax.lax.stop_gradient((jnp.moveaxis(means, 0, -2), jnp.moveaxis(stds, 0, -2)))
+
+    return skills
+
+
 def make_nets(args: Args, spec: Spec) -> Nets:
     low, high = jnp.asarray(spec.obs_low, jnp.float32), jnp.asarray(spec.obs_high, jnp.float32)
     norm = lambda o: normalize_obs(o, low, high)  # noqa: E731
-    skills = None
-    if spec.num_skills:
-        s_bounds = (jnp.asarray(spec.skill_obs_low, jnp.float32), jnp.asarray(spec.skill_obs_high, jnp.float32))
-
-        def skills(frozen, obs):
-            one = lambda p: selmo_mjx.policy_apply(p, obs, s_bounds, spec.skill_init_scale, spec.skill_min_scale)  # noqa: E731
-            means, stds = jax.vmap(one)(jax.lax.stop_gradient(frozen))  # [K, ..., D]
-            return jax.lax.stop_gradient((jnp.moveaxis(means, 0, -2), jnp.moveaxis(stds, 0, -2)))
-
     comp = selmo_mjx.Policy(spec.act_size, tuple(args.policy_hidden), args.policy_init_scale, args.policy_min_scale)
     return Nets(HighLevel(spec.num_skills + 1, tuple(args.high_level_hidden)), comp,
-                Critic(tuple(args.critic_hidden)), norm, skills)
+                Critic(tuple(args.critic_hidden)), norm, make_skills(spec))
 
 
 def mixture(nets: Nets, params, frozen, obs):
