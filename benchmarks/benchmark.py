@@ -64,6 +64,9 @@ class Args:
     of this script, one part each, merged into one table)."""
     selmo_args: str = ""
     """Extra selmo_mjx.py flags for (b) and (c), one string, e.g. --selmo-args "--num-envs 2048"."""
+    profile_dir: str = ""
+    """Also trace one more learner call (b) with jax.profiler into this folder (a Perfetto
+    trace.json.gz per env; summarise with benchmarks/trace_summary.py); empty = no trace."""
 
 
 def card() -> str:
@@ -145,6 +148,10 @@ def bench_learner(env_name: str, a: Args) -> dict:
     dt = time.perf_counter() - t0
     if ok != n:
         raise RuntimeError(f"only {ok}/{n} updates ran: the replay starved")
+    if a.profile_dir:  # after the timed call, so the trace does not perturb the number
+        with jax.profiler.trace(os.path.join(a.profile_dir, env_name), create_perfetto_trace=True):
+            ts, ok = fn(ts)
+            jax.block_until_ready(ok)
     rate = n / dt
     p = peak(a.matmul_precision)
     return {"part": "learner", "env": env_name, "updates_per_s": rate, "flops_per_update": flops,
