@@ -285,23 +285,6 @@ def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
             assert not np.array_equal(jax.tree.leaves(online)[0], jax.tree.leaves(old_target)[0])
 
 
-def test_interleaved_learner_steps_pair_each_model_step_with_a_policy_step(tmp_path):
-    # K = 2 model steps and 3 policy steps: pairs (model 1, policy 1), (model 2, policy 2), then
-    # the surplus policy step. Policy step 1 runs when D_pi holds ONLY model step 1's 8 labelled
-    # items, so it draws exactly those (sequential steps would draw 8 of 16).
-    args = tiny_args(tmp_path, interleave_learner_steps=True, policy_steps_ratio=1.5)
-    _, learner = S.get_learner(args)
-    ts = jax.device_put(learner.init(jax.random.PRNGKey(0)), jax.devices()[0])
-    run = learner.iteration.lower(ts).compile()
-    ts, _ = run(ts)  # 4 trajectories < batch 8: collect only
-    ts, m = run(ts)
-    assert float(m["perf/model_updates"]) == 2 and float(m["perf/policy_updates"]) == 3
-    assert int(ts.model_steps) == 2 and int(ts.policy_steps) == 3 and int(ts.policy_replay.size) == 16
-    count = np.asarray(ts.policy_replay.count)
-    assert np.all(count[:8] >= 1) and count.sum() == 3 * args.batch_size, count
-    assert np.isfinite(float(m["losses/critic_loss"])) and np.isfinite(float(m["losses/model_loss"]))
-
-
 def _final_state(run_dir, learner):
     return S.restore_checkpoint(run_dir, learner.init(jax.random.PRNGKey(0)))
 
@@ -457,17 +440,30 @@ def test_capture_video_without_the_mp4_writer_fails_before_training(tmp_path, mo
     assert os.listdir(tmp_path) == []  # refused before a run directory was made
 
 
-def test_jaco_smoke_run(tmp_path):
-    """The whole loop on JACO (72 obs, 9 actions, sparse tasks): bank for jaco, refused as op3."""
-    run = S.train(tiny_args(tmp_path, env="jaco", max_iterations=3), progress=False)
+def test_jaco_smoke_run_with_interleaved_learner_steps(tmp_path):
+    """The whole loop on JACO (72 obs, 9 actions, sparse tasks): bank for jaco, refused as op3.
+    It also runs the learner steps interleaved (the OP3 tests run them in sequence), with
+    K = 2 model steps and 3 policy steps: pairs (model 1, policy 1), (model 2, policy 2), then
+    the surplus policy step."""
+    args = tiny_args(tmp_path, env="jaco", max_iterations=2, interleave_learner_steps=True, policy_steps_ratio=1.5)
+    run = S.train(args, progress=False)
     bank = S.load_bank(os.path.join(run, "bank"), expected_env="jaco")
     assert bank.obs_low.shape == (72,) and len(bank) >= 1
     acts = jax.vmap(S.policy_mean, in_axes=(0, None, None))(bank.params, jnp.zeros((2, 72)), bank.obs_bounds)
     assert acts.shape == (len(bank), 2, 9)
     with pytest.raises(S.BankError, match="not 'op3'"):
         S.load_bank(os.path.join(run, "bank"), expected_env="op3")
-    assert "task/lift_red_return" in common.read_scalars(run)
-    assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["2", "3"]  # every 2 + the end
+    scalars = common.read_scalars(run)
+    assert "task/lift_red_return" in scalars
+    assert scalars["perf/model_updates"]["values"] == [0, 2] and scalars["perf/policy_updates"]["values"] == [0, 3]
+    assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["2"]
+    # Iteration 1 only collects (4 trajectories < batch 8). In iteration 2, policy step 1 runs
+    # while D_pi holds ONLY model step 1's 8 labelled items, so it draws exactly those; steps in
+    # sequence would draw 8 of 16.
+    ts, _ = _final_state(run, S.get_learner(args)[1])
+    count = np.asarray(ts.policy_replay.count)
+    assert int(ts.policy_replay.size) == 16 and count.sum() == 3 * args.batch_size
+    assert np.all(count[:8] >= 1), count
 
 
 # ---------------------------------------------------------------------------------------------
