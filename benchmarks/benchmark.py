@@ -63,7 +63,8 @@ class Args:
     """Measure nothing: render the table from the rows already in --out-json (e.g. several runs
     of this script, one part each, merged into one table)."""
     selmo_args: str = ""
-    """Extra selmo_mjx.py flags for (b) and (c), one string, e.g. --selmo-args "--num-envs 2048"."""
+    """Extra selmo_mjx.py flags for (b) and (c), one string, e.g. "--selmo-args=--num-envs 2048"
+    (with the `=`: a separate value that starts with -- is read as a flag)."""
     profile_dir: str = ""
     """Also trace one more learner call (b) with jax.profiler into this folder (a Perfetto
     trace.json.gz per env; summarise with benchmarks/trace_summary.py); empty = no trace."""

@@ -1,8 +1,11 @@
-"""Summarise the GPU side of a jax.profiler Perfetto trace: `python benchmarks/trace_summary.py TRACE_DIR_OR_FILE [N]`.
+"""Summarise the device side of a jax.profiler Perfetto trace:
 
-Prints, per device lane (a stream's kernels, or a row of XLA ops/modules): events, the span from the first kernel's start to the last
-kernel's end, the time at least one kernel ran (busy; the rest of the span the device waited on
-the host: launches, syncs), and the N kernels that took the most time.
+    python benchmarks/trace_summary.py TRACE_DIR_OR_FILE [N]
+
+Prints, per device lane (a stream's kernels, or a row of XLA ops/modules): its events, the span
+from the first event's start to the last one's end, the time at least one event ran (busy; for
+the rest of the span the device waited on the host: launches, syncs), and the N event names that
+took the most time.
 """
 
 import collections

@@ -8,6 +8,7 @@ import dataclasses
 import glob
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -445,7 +446,7 @@ def test_jaco_smoke_run_with_interleaved_learner_steps(tmp_path):
     It also runs the learner steps interleaved (the OP3 tests run them in sequence), with
     K = 2 model steps and 3 policy steps: pairs (model 1, policy 1), (model 2, policy 2), then
     the surplus policy step."""
-    args = tiny_args(tmp_path, env="jaco", max_iterations=2, interleave_learner_steps=True, policy_steps_ratio=1.5)
+    args = tiny_args(tmp_path, env="jaco", max_iterations=3, interleave_learner_steps=True, policy_steps_ratio=1.5)
     run = S.train(args, progress=False)
     bank = S.load_bank(os.path.join(run, "bank"), expected_env="jaco")
     assert bank.obs_low.shape == (72,) and len(bank) >= 1
@@ -455,12 +456,14 @@ def test_jaco_smoke_run_with_interleaved_learner_steps(tmp_path):
         S.load_bank(os.path.join(run, "bank"), expected_env="op3")
     scalars = common.read_scalars(run)
     assert "task/lift_red_return" in scalars
-    assert scalars["perf/model_updates"]["values"] == [0, 2] and scalars["perf/policy_updates"]["values"] == [0, 3]
-    assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["2"]
+    assert scalars["perf/model_updates"]["values"] == [0, 2, 2] and scalars["perf/policy_updates"]["values"] == [0, 3, 3]
+    assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["2", "3"]  # every 2 + the end
     # Iteration 1 only collects (4 trajectories < batch 8). In iteration 2, policy step 1 runs
     # while D_pi holds ONLY model step 1's 8 labelled items, so it draws exactly those; steps in
-    # sequence would draw 8 of 16.
-    ts, _ = _final_state(run, S.get_learner(args)[1])
+    # sequence would draw 8 of 16. Checkpoint 2 is read from a copy that holds only it.
+    at_2 = tmp_path / "at_iteration_2"
+    shutil.copytree(os.path.join(run, "checkpoints", "2"), at_2 / "checkpoints" / "2")
+    ts, _ = _final_state(str(at_2), S.get_learner(args)[1])
     count = np.asarray(ts.policy_replay.count)
     assert int(ts.policy_replay.size) == 16 and count.sum() == 3 * args.batch_size
     assert np.all(count[:8] >= 1), count
