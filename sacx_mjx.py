@@ -16,7 +16,8 @@ intention's policy head and Q head learn off-policy from that replay on its own 
           one set of dual variables per intention (acme's defaults).
 MPO rather than SAC's entropy-regularised policy step: the project's other scripts (selmo_mjx.py,
 rhpo_mjx.py) use MPO, so the comparison in the RHPO figure differs only in what it should (hand-
-designed auxiliary rewards vs. SelMo skills), not in the policy optimiser.
+designed auxiliary rewards vs. SelMo skills), not in the policy optimiser. The loss, Retrace and the
+Gaussian math are selmo_mjx.py's own functions, vmapped over intentions, not a copy.
 
 Networks (the SelMo sizes, DESIGN.md; heads per intention on a shared torso, as in SAC-X):
   policy: obs in [-1, 1] -> FC256 elu FC256 elu (shared) -> per intention FC128 -> Gaussian head
@@ -65,6 +66,8 @@ import tyro
 
 import common
 import envs
+# The MPO loss, Retrace and the Gaussian math are SelMo's: one implementation, tested in tests/test_selmo.py.
+from selmo_mjx import clip_duals, gaussian_log_prob, init_duals, mpo_loss, retrace_targets, trace_coefficients
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +143,8 @@ class Args:
     """KL bound on the policy mean, per action dimension."""
     epsilon_stddev: float = 1e-6
     """KL bound on the policy stddev, per action dimension."""
+    per_dim_constraining: bool = True
+    """Constrain the KL per action dimension (acme default); else on the sum over dimensions."""
     init_log_temperature: float = 10.0
     """Initial temperature dual (softplus-parametrised)."""
     init_log_alpha_mean: float = 10.0
@@ -239,95 +244,6 @@ class Critic(nn.Module):
         return MultiDense(self.heads, 1)(x)[..., 0]
 
 
-def gaussian_logprob(x, mean, std):
-    """Sum over the last axis of the diagonal-Gaussian log density."""
-    z = (x - mean) / std
-    return jnp.sum(-0.5 * z**2 - jnp.log(std) - 0.5 * jnp.log(2 * jnp.pi), axis=-1)
-
-
-def gaussian_kl(mean_p, std_p, mean_q, std_q):
-    """Per-dimension KL(p || q) of diagonal Gaussians."""
-    return jnp.log(std_q / std_p) + (std_p**2 + (mean_p - mean_q) ** 2) / (2 * std_q**2) - 0.5
-
-
-# ================================================================================================
-# Retrace and MPO
-# ================================================================================================
-def retrace_targets(rewards, q_taken, v_next, log_rhos, terminal, done, discount, lam):
-    """Retrace targets of one intention over one segment (all arrays (T,), time-major).
-
-    rewards[t]  r_t;  q_taken[t]  Q_target(s_t, a_t);  v_next[t]  E_{a~pi} Q_target(s'_t, a) at the
-    TRUE next state s'_t (obs_before_reset);  log_rhos[t]  log pi(a_t|s_t) - log mu(a_t|s_t);
-    terminal[t]  the episode terminated at t (no bootstrap);  done[t]  the episode ended at t by
-    termination or time limit (the trace is cut: s_{t+1} starts a new episode).
-
-        G_t = r_t + gamma (1 - terminal_t) [ v_next_t + (1 - done_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1})) ]
-        c_t = lam * min(1, pi/mu),    G_{T-1} = r_{T-1} + gamma (1 - terminal_{T-1}) v_next_{T-1}.
-    """
-    c = lam * jnp.minimum(1.0, jnp.exp(log_rhos))
-    # correction carried from t+1 back to t: c_{t+1} (G_{t+1} - Q_{t+1})
-    corr_next = jnp.concatenate([c[1:], jnp.zeros(1)])
-    q_next = jnp.concatenate([q_taken[1:], jnp.zeros(1)])
-
-    def step(g_next, xs):
-        r, v, term, dn, c_n, q_n = xs
-        g = r + discount * (1.0 - term) * (v + (1.0 - dn) * c_n * (g_next - q_n))
-        return g, g
-
-    xs = (rewards, v_next, terminal, done, corr_next, q_next)
-    _, g = jax.lax.scan(step, jnp.zeros(()), xs, reverse=True)
-    # the last step has no successor in the segment: its correction term is zero by c_n = 0.
-    return g
-
-
-def mpo_policy_loss(duals, online_mean, online_std, target_mean, target_std, actions, q, args: Args):
-    """Decoupled MPO loss of one intention (acme's form). actions (N, S, A), q (N, S), dists (S, A)."""
-    eps = 1e-8
-    temperature = jax.nn.softplus(duals["log_temperature"]) + eps
-    alpha_mean = jax.nn.softplus(duals["log_alpha_mean"]) + eps
-    alpha_std = jax.nn.softplus(duals["log_alpha_stddev"]) + eps
-    log_n = jnp.log(float(q.shape[0]))
-
-    def weights_and_dual(values, bound, temp):
-        tempered = jax.lax.stop_gradient(values) / temp
-        weights = jax.lax.stop_gradient(jax.nn.softmax(tempered, axis=0))
-        loss = temp * (bound + jnp.mean(jax.scipy.special.logsumexp(tempered, axis=0)) - log_n)
-        return weights, loss
-
-    weights, loss_temperature = weights_and_dual(q, args.epsilon, temperature)
-    kl_q = jnp.mean(jnp.sum(weights * jnp.log(q.shape[0] * weights + 1e-8), axis=0))
-    if args.action_penalization:
-        penalty_temp = jax.nn.softplus(duals["log_penalty_temperature"]) + eps
-        cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)
-        w_pen, loss_pen = weights_and_dual(cost, args.epsilon_penalty, penalty_temp)
-        weights = weights + w_pen
-        loss_temperature = loss_temperature + loss_pen
-
-    # fixed-stddev (learns the mean) and fixed-mean (learns the stddev) online distributions
-    logp_mean = gaussian_logprob(actions, online_mean, target_std)
-    logp_std = gaussian_logprob(actions, target_mean, online_std)
-    loss_policy = -jnp.mean(jnp.sum(weights * logp_mean, axis=0)) - jnp.mean(jnp.sum(weights * logp_std, axis=0))
-
-    kl_mean = jnp.mean(gaussian_kl(target_mean, target_std, online_mean, target_std), axis=0)  # (A,)
-    kl_std = jnp.mean(gaussian_kl(target_mean, target_std, target_mean, online_std), axis=0)
-    loss_kl = jnp.sum(jax.lax.stop_gradient(alpha_mean) * kl_mean) + jnp.sum(jax.lax.stop_gradient(alpha_std) * kl_std)
-    loss_alpha = jnp.sum(alpha_mean * (args.epsilon_mean - jax.lax.stop_gradient(kl_mean))) + jnp.sum(
-        alpha_std * (args.epsilon_stddev - jax.lax.stop_gradient(kl_std))
-    )
-    loss = loss_policy + loss_kl + loss_alpha + loss_temperature
-    stats = {
-        "temperature": temperature[0],
-        "alpha_mean": jnp.mean(alpha_mean),
-        "alpha_stddev": jnp.mean(alpha_std),
-        "kl_q_rel": kl_q / args.epsilon,
-        "kl_mean_rel": jnp.mean(kl_mean) / args.epsilon_mean,
-        "kl_stddev_rel": jnp.mean(kl_std) / args.epsilon_stddev,
-        "pi_stddev": jnp.mean(online_std),
-        "loss_policy": loss_policy,
-    }
-    return loss, stats
-
-
 # ================================================================================================
 # Setup: dims, networks, learner state, replay
 # ================================================================================================
@@ -364,13 +280,9 @@ def init_learner(key, args: Args, spec: Spec):
     act = jnp.zeros((1, spec.num_intentions, spec.action_dim))
     policy_params = policy.init(k_pi, obs)
     critic_params = critic.init(k_q, obs, act)
-    n_i, a = spec.num_intentions, spec.action_dim
-    duals = {  # strongly typed: a checkpoint restores strong types, and jit keys on weak_type
-        "log_temperature": jnp.full((n_i, 1), args.init_log_temperature, jnp.float32),
-        "log_alpha_mean": jnp.full((n_i, a), args.init_log_alpha_mean, jnp.float32),
-        "log_alpha_stddev": jnp.full((n_i, a), args.init_log_alpha_stddev, jnp.float32),
-        "log_penalty_temperature": jnp.full((n_i, 1), args.init_log_temperature, jnp.float32),
-    }
+    duals = jax.tree.map(  # one set per intention: leading axis I
+        lambda x: jnp.tile(x, (spec.num_intentions, 1)), init_duals(args, spec.action_dim)
+    )
     return {
         "policy": policy_params,
         "critic": critic_params,
@@ -460,15 +372,14 @@ def make_learner_update(args: Args, spec: Spec, normalise):
         q_target_taken = critic.apply(learner["target_critic"], obs, actions_i)
         v_next = jnp.mean(q_sampled[:, :, 1:], axis=0)  # (B, T, I)
         pi_mean, pi_std = policy.apply(learner["target_policy"], obs)
-        log_pi = gaussian_logprob(actions_i, pi_mean, pi_std)  # (B, T, I)
+        log_pi = jnp.sum(gaussian_log_prob(actions_i, pi_mean, pi_std), axis=-1)  # (B, T, I)
         log_rhos = log_pi - batch["logp_mu"][..., None]
         per_seq = jax.vmap(  # over intentions (axis -1), then batch (axis 0)
-            jax.vmap(retrace_targets, in_axes=(-1, -1, -1, -1, None, None, None, None), out_axes=-1),
-            in_axes=(0, 0, 0, 0, 0, 0, None, None),
+            jax.vmap(retrace_targets, in_axes=(-1, None, None, -1, -1, -1, None), out_axes=-1),
+            in_axes=(0, 0, 0, 0, 0, 0, None),
         )
-        targets = per_seq(
-            batch["reward"], q_target_taken, v_next, log_rhos, batch["terminal"], batch["done"], args.discount, args.retrace_lambda
-        )
+        c = trace_coefficients(log_rhos, args.retrace_lambda)
+        targets = per_seq(batch["reward"], batch["terminal"], batch["done"], q_target_taken, v_next, c, args.discount)
         targets = jax.lax.stop_gradient(targets)
         critic_loss = 0.5 * jnp.mean((q_online - targets) ** 2)
 
@@ -477,7 +388,7 @@ def make_learner_update(args: Args, spec: Spec, normalise):
         flat = lambda x: jnp.moveaxis(x.reshape((-1,) + x.shape[-2:]), -2, 0)  # (..., I, A) -> (I, S, A)  # noqa: E731
         flat_n = lambda x: jnp.moveaxis(x.reshape((x.shape[0], -1) + x.shape[-2:]), -2, 0)  # (N, ..., I, A) -> (I, N, S, A)  # noqa: E731
         q_pol = jnp.moveaxis(q_sampled[:, :, :t_len].reshape(args.num_action_samples, -1, n_i), -1, 0)  # (I, N, S)
-        losses, stats = jax.vmap(lambda d, om, os_, tm, ts, a, q: mpo_policy_loss(d, om, os_, tm, ts, a, q, args))(
+        losses, stats = jax.vmap(lambda d, om, os_, tm, ts, a, q: mpo_loss(d, om, os_, tm, ts, a, q, args))(
             params["duals"],
             flat(o_mean),
             flat(o_std),
@@ -504,9 +415,7 @@ def make_learner_update(args: Args, spec: Spec, normalise):
         upd, opt_critic = critic_opt.update(grads["critic"], learner["opt_critic"])
         critic_params = optax.apply_updates(learner["critic"], upd)
         upd, opt_duals = dual_opt.update(grads["duals"], learner["opt_duals"])
-        duals = optax.apply_updates(learner["duals"], upd)
-        # keep the softplus-parametrised duals from collapsing (acme's floor of -18)
-        duals = jax.tree.map(lambda x: jnp.maximum(x, -18.0), duals)
+        duals = clip_duals(optax.apply_updates(learner["duals"], upd))  # acme's floor of -18
         steps = learner["steps"] + 1
         new = {
             "policy": policy_params,
@@ -642,7 +551,7 @@ def build(graph_args: Args):
         mean = jnp.take_along_axis(mean, sel, axis=1)[:, 0]
         std = jnp.take_along_axis(std, sel, axis=1)[:, 0]
         action = mean + std * jax.random.normal(k_a, mean.shape)
-        logp = gaussian_logprob(action, mean, std)
+        logp = jnp.sum(gaussian_log_prob(action, mean, std), axis=-1)
         nstate = train_env.step(env_state, action)
         reward = jnp.stack([nstate.metrics[t] for t in spec.intentions], axis=-1)
         done = nstate.done
@@ -852,7 +761,7 @@ def train(args: Args) -> str:
         env_steps += steps_per_iter
         episodes += int(metrics["episodes"])
         sps, ups = steps_per_iter / dt, (k / dt if do_learn else 0.0)
-        learner_names = ("q/", "retrace", "rho/", "critic", "policy", "temperature", "alpha", "kl_", "pi_", "loss")
+        learner_names = ("q/", "retrace", "rho/", "critic", "policy", "mpo/", "losses/")
         for name, value in metrics.items():
             if (not do_learn and name.startswith(learner_names)) or (name.startswith("train_return") and not metrics["episodes"]):
                 continue  # nothing learned / no episode finished in this iteration

@@ -15,8 +15,10 @@ import sacx_mjx as sx
 
 # -- Retrace ---------------------------------------------------------------------------------------
 def _retrace(r, q, v, log_rhos, terminal, done, discount=0.9, lam=1.0):
-    f = lambda *a: sx.retrace_targets(*(jnp.asarray(x, jnp.float32) for x in a), discount, lam)  # noqa: E731
-    return np.asarray(f(r, q, v, log_rhos, terminal, done))
+    """SAC-X's critic target as its learner forms it: SelMo's Retrace with c = lam min(1, pi/mu)."""
+    r, q, v, log_rhos, terminal, done = (jnp.asarray(x, jnp.float32) for x in (r, q, v, log_rhos, terminal, done))
+    c = sx.trace_coefficients(log_rhos, lam)
+    return np.asarray(sx.retrace_targets(r, terminal, done, q, v, c, discount))
 
 
 R, Q, V = [1.0, 2.0, 3.0], [0.5, 1.0, 1.5], [0.2, 0.4, 0.6]
@@ -130,7 +132,7 @@ def test_each_q_head_learns_its_own_reward():
         "data": {
             "obs": obs[:, :-1], "next_obs": obs[:, 1:], "action": action, "reward": reward,
             "terminal": jnp.zeros((b, t)), "done": jnp.zeros((b, t)),
-            "logp_mu": sx.gaussian_logprob(action, 0.0, 0.5), "intention": jnp.zeros((b, t), jnp.int32),
+            "logp_mu": jnp.sum(sx.gaussian_log_prob(action, 0.0, 0.5), axis=-1), "intention": jnp.zeros((b, t), jnp.int32),
         },
         "pos": jnp.zeros((), jnp.int32), "size": jnp.asarray(b, jnp.int32),
     }
