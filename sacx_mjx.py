@@ -674,11 +674,12 @@ def load_checkpoint(run_dir, template):
     path, tree = _read_checkpoint(run_dir)
     refs, treedef = jax.tree.flatten(template)
     leaves = [tree["leaves"][k] for k in sorted(tree["leaves"])]
+    other = "written by another config or version of sacx_mjx.py; start a new run"
     if len(leaves) != len(refs):
-        raise ValueError(f"{path}: {len(leaves)} arrays, but this config's state has {len(refs)}")
+        raise ValueError(f"{path}: {len(leaves)} arrays, but this config's state has {len(refs)} ({other})")
     for i, (ref, x) in enumerate(zip(refs, leaves)):
         if x.shape != ref.shape or x.dtype != ref.dtype:
-            raise ValueError(f"{path}: array {i} is {x.shape} {x.dtype}, expected {ref.shape} {ref.dtype}")
+            raise ValueError(f"{path}: array {i} is {x.shape} {x.dtype}, expected {ref.shape} {ref.dtype} ({other})")
     return jax.tree.unflatten(treedef, [jnp.asarray(x) for x in leaves]), json.loads(tree["meta"])
 
 
