@@ -71,6 +71,7 @@ from selmo_mjx import (  # noqa: E402
     dual_value,
     e_step_weights_and_temperature_loss,
     gaussian_kl,
+    gaussian_log_prob,
     kl_penalty_and_dual_loss,
     normalize_obs,
     retrace_targets,
@@ -374,11 +375,6 @@ class Critic(nn.Module):
             if i < len(self.hidden) - 1:  # the paper lists no nonlinearity before the output layer
                 x = nn.elu(x)
         return nn.Dense(1, kernel_init=nn.initializers.truncated_normal(0.01), name="q")(x)[..., 0]
-
-
-def gaussian_log_prob(x, mean, std):
-    """Log density of a diagonal Gaussian, summed over the last axis."""
-    return jnp.sum(selmo_mjx.gaussian_log_prob(x, mean, std), axis=-1)
 
 
 def mixture_log_prob(action, logits, means, stds):

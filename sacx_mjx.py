@@ -372,7 +372,7 @@ def make_learner_update(args: Args, spec: Spec, normalise):
         q_target_taken = critic.apply(learner["target_critic"], obs, actions_i)
         v_next = jnp.mean(q_sampled[:, :, 1:], axis=0)  # (B, T, I)
         pi_mean, pi_std = policy.apply(learner["target_policy"], obs)
-        log_pi = jnp.sum(gaussian_log_prob(actions_i, pi_mean, pi_std), axis=-1)  # (B, T, I)
+        log_pi = gaussian_log_prob(actions_i, pi_mean, pi_std)  # (B, T, I)
         log_rhos = log_pi - batch["logp_mu"][..., None]
         per_seq = jax.vmap(  # over intentions (axis -1), then batch (axis 0)
             jax.vmap(retrace_targets, in_axes=(-1, None, None, -1, -1, -1, None), out_axes=-1),
@@ -551,7 +551,7 @@ def build(graph_args: Args):
         mean = jnp.take_along_axis(mean, sel, axis=1)[:, 0]
         std = jnp.take_along_axis(std, sel, axis=1)[:, 0]
         action = mean + std * jax.random.normal(k_a, mean.shape)
-        logp = jnp.sum(gaussian_log_prob(action, mean, std), axis=-1)
+        logp = gaussian_log_prob(action, mean, std)
         nstate = train_env.step(env_state, action)
         reward = jnp.stack([nstate.metrics[t] for t in spec.intentions], axis=-1)
         done = nstate.done

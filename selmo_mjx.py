@@ -368,8 +368,8 @@ def policy_mean(params, obs, obs_bounds):
 
 
 def gaussian_log_prob(x, mean, std):
-    """Per-dimension log density of a diagonal Gaussian."""
-    return -0.5 * jnp.square((x - mean) / std) - jnp.log(std) - 0.5 * jnp.log(2.0 * jnp.pi)
+    """Log density of a diagonal Gaussian: the per-dimension terms summed over the last axis."""
+    return jnp.sum(-0.5 * jnp.square((x - mean) / std) - jnp.log(std) - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
 
 
 def gaussian_kl(mean_p, std_p, mean_q, std_q):
@@ -509,7 +509,7 @@ def mpo_loss(duals: Duals, online_mean, online_std, target_mean, target_std, act
         loss_temperature = loss_temperature + pen_loss
 
     def cross_entropy(mean, std):
-        log_prob = jnp.sum(gaussian_log_prob(actions, mean, std), axis=-1)  # [N, S]
+        log_prob = gaussian_log_prob(actions, mean, std)  # [N, S]
         return jnp.mean(-jnp.sum(weights * log_prob, axis=0))
 
     loss_policy = cross_entropy(online_mean, target_std) + cross_entropy(target_mean, online_std)
@@ -744,7 +744,7 @@ def make_learner(args: Args, env) -> Learner:
             obs = env_state.obs
             mean, std = policy.apply(ts.policy_params, norm(obs))
             action = mean + std * jax.random.normal(k, mean.shape)
-            logp = jnp.sum(gaussian_log_prob(action, mean, std), axis=-1)
+            logp = gaussian_log_prob(action, mean, std)
             nxt = train_env.step(env_state, jnp.clip(action, -1.0, 1.0))
             done = nxt.done.astype(jnp.float32)
             trunc = nxt.info["truncation"].astype(jnp.float32)
@@ -834,7 +834,7 @@ def make_learner(args: Args, env) -> Learner:
         v_next = jnp.take_along_axis(jnp.mean(q_all, axis=0).reshape(B, R), next_rows, axis=1)
 
         # Retrace critic target (target networks, stored behaviour log-probs).
-        log_rho = jnp.sum(gaussian_log_prob(action, t_mean, t_std), -1) - batch["logp"].reshape(-1)
+        log_rho = gaussian_log_prob(action, t_mean, t_std) - batch["logp"].reshape(-1)
         c = trace_coefficients(log_rho, args.retrace_lambda)
         q_taken_target = critic.apply(target_critic_params, s, action)
         end = jnp.maximum(batch["terminal"], batch["truncation"])

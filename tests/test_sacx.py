@@ -132,7 +132,7 @@ def test_each_q_head_learns_its_own_reward():
         "data": {
             "obs": obs[:, :-1], "next_obs": obs[:, 1:], "action": action, "reward": reward,
             "terminal": jnp.zeros((b, t)), "done": jnp.zeros((b, t)),
-            "logp_mu": jnp.sum(sx.gaussian_log_prob(action, 0.0, 0.5), axis=-1), "intention": jnp.zeros((b, t), jnp.int32),
+            "logp_mu": sx.gaussian_log_prob(action, 0.0, 0.5), "intention": jnp.zeros((b, t), jnp.int32),
         },
         "pos": jnp.zeros((), jnp.int32), "size": jnp.asarray(b, jnp.int32),
     }
