@@ -129,39 +129,41 @@ def _rollout_key(key: jax.Array, i: int | jax.Array) -> jax.Array:
     return jax.random.fold_in(key, i)
 
 
-def _episode_returns(env, policy_fn, params, key):
-    """One episode of the policy mean from `env.reset(key)`, without auto-reset.
+@functools.partial(jax.jit, static_argnums=(0, 1, 4))
+def _evaluate_chunk(env, policy_fn, stacked_params, key, num_rollouts):
+    """(returns (S, R, tasks), lengths (S, R)) of S stacked snapshots x R rollouts, one XLA job.
 
-    Step t (1..episode_length) counts, its task rewards added and the length increased, iff the
-    episode had not terminated before it: the step whose `done` is set still counts, every later
-    step is masked out (with `where`, so NaNs of a diverged, already-finished episode cannot leak).
-    An episode whose reset state is already `done` has length 0 and returns 0.
+    Each episode runs the policy mean from `env.reset(key_i)` without auto-reset. Step t
+    (1..episode_length) counts, its task rewards added and the length increased, iff the episode
+    had not terminated before it: the step whose `done` is set still counts, every later step is
+    masked out (with `where`, so NaNs of a diverged, already-finished episode cannot leak). An
+    episode whose reset state is already `done` has length 0 and returns 0.
+
+    The scan over time is outermost and the S x R envs step as ONE flat batch inside it. Vmapping a
+    whole-episode scan instead makes jax batch the MJX step twice per vmap level (the scan's carry
+    fixpoint): tracing the OP3 evaluator took 46 s that way and takes 24 s this way (2-core CPU).
     """
-    state = env.reset(key)
+    num_snapshots = _num_snapshots(stacked_params)
+    batch = num_snapshots * num_rollouts
+    keys = jax.vmap(lambda i: _rollout_key(key, i))(jnp.arange(num_rollouts))
+    # Rollout i starts from the same state for every snapshot: reset R envs, tile them S times.
+    state = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_snapshots, *x.shape)).reshape(batch, *x.shape[1:]),
+                         jax.vmap(env.reset)(keys))
+    act = jax.vmap(jax.vmap(policy_fn, in_axes=(None, 0)))  # snapshot s acts on its own R observations
 
     def body(carry, _):
         state, alive, returns, length = carry
-        state = env.step(state, policy_fn(params, state.obs))
-        rewards = jnp.stack([jnp.asarray(state.metrics[t], jnp.float32) for t in env.task_names])
-        returns = returns + jnp.where(alive, rewards, 0.0)
+        obs = state.obs.reshape(num_snapshots, num_rollouts, *state.obs.shape[1:])
+        state = jax.vmap(env.step)(state, act(stacked_params, obs).reshape(batch, -1))
+        rewards = jnp.stack([jnp.asarray(state.metrics[t], jnp.float32) for t in env.task_names], axis=-1)
+        returns = returns + jnp.where(alive[:, None], rewards, 0.0)
         length = length + alive.astype(jnp.int32)
         alive = alive & ~(state.done > 0)
         return (state, alive, returns, length), None
 
-    init = (state, ~(state.done > 0), jnp.zeros(len(env.task_names), jnp.float32), jnp.zeros((), jnp.int32))
+    init = (state, ~(state.done > 0), jnp.zeros((batch, len(env.task_names)), jnp.float32), jnp.zeros(batch, jnp.int32))
     _, _, returns, length = jax.lax.scan(body, init, None, length=env.episode_length)[0]
-    return returns, length
-
-
-@functools.partial(jax.jit, static_argnums=(0, 1, 4))
-def _evaluate_chunk(env, policy_fn, stacked_params, key, num_rollouts):
-    """(returns (S, R, tasks), lengths (S, R)) of S stacked snapshots x R rollouts, one XLA job."""
-    keys = jax.vmap(lambda i: _rollout_key(key, i))(jnp.arange(num_rollouts))
-
-    def one_snapshot(params):
-        return jax.vmap(lambda k: _episode_returns(env, policy_fn, params, k))(keys)
-
-    return jax.vmap(one_snapshot)(stacked_params)
+    return returns.reshape(num_snapshots, num_rollouts, -1), length.reshape(num_snapshots, num_rollouts)
 
 
 def evaluate_policies(
@@ -192,7 +194,7 @@ def evaluate_policies(
         bound memory, on CPU, and for banks that grow during training.
 
     Each episode runs `env.episode_length` control steps from `env.reset`; steps after the one
-    that set `state.done` are masked out (see `_episode_returns`).
+    that set `state.done` are masked out (see `_evaluate_chunk`).
 
     Returns numpy arrays, S = number of snapshots, R = num_rollouts:
       f"{task}_mean", f"{task}_std": (S,) mean and population std (ddof 0) of the episode return
