@@ -17,9 +17,16 @@ import os
 # an 8-hinge chain stepped in 826 ms vs 1.5 ms). The flag only touches the CPU backend, so it is
 # harmless on a GPU; it must be set before JAX creates its CPU client, i.e. before first use.
 # jaxlib 0.11 dropped the flag, and XLA aborts on an unknown flag: add it only where it exists.
+def add_xla_flag(flag: str) -> None:
+    """Appends `--name=value` to XLA_FLAGS unless the user's XLA_FLAGS already set that name."""
+    name = flag.lstrip("-").split("=")[0]
+    if name not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+
+
 _JAXLIB = tuple(int(x) for x in importlib.metadata.version("jaxlib").split(".")[:2])
-if _JAXLIB < (0, 11) and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+if _JAXLIB < (0, 11):
+    add_xla_flag("--xla_cpu_use_fusion_emitters=false")
 
 from envs.base import MjxEnv, wrap_for_training  # noqa: E402
 
@@ -40,4 +47,4 @@ def make(name: str, **overrides) -> MjxEnv:
     return getattr(importlib.import_module(module), cls)(**overrides)
 
 
-__all__ = ["MjxEnv", "make", "names", "wrap_for_training"]
+__all__ = ["MjxEnv", "add_xla_flag", "make", "names", "wrap_for_training"]

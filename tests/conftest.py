@@ -6,17 +6,17 @@ import sys
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+# Importing envs adds --xla_cpu_use_fusion_emitters=false where this jaxlib knows the flag: XLA's
+# CPU fusion emitters blow up with kinematic-chain depth (an 8-hinge MJX chain: 826 ms vs 1.5 ms
+# per step, DESIGN.md), and the robots here are such chains. Neither import creates a JAX backend,
+# so flags added here still apply.
+import envs  # noqa: E402
+
 # The tests are few-step smoke runs whose time is almost all XLA compiling the JACO/OP3 graphs;
 # LLVM's optimisation level 0 compiles those about 30% faster (CPU, measured on the learner-gating
 # test: 83 s -> 57 s) and runs them slower, which few steps do not notice. Tests only: training
 # keeps XLA's default. Subprocess tests inherit it through the environment.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
-
-# Importing envs adds --xla_cpu_use_fusion_emitters=false where this jaxlib knows the flag: XLA's
-# CPU fusion emitters blow up with kinematic-chain depth (an 8-hinge MJX chain: 826 ms vs 1.5 ms
-# per step, DESIGN.md), and the robots here are such chains.
-import envs  # noqa: E402,F401
+envs.add_xla_flag("--xla_backend_optimization_level=0")
 
 # The slowest files first: pytest-xdist's `--dist loadfile` (pyproject addopts) hands whole files
 # to its workers in collection order, so the file that compiles the most graphs must not start last.
