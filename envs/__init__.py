@@ -13,10 +13,7 @@ import importlib
 import importlib.metadata
 import os
 
-# XLA's CPU fusion emitters make MJX kinematic chains hundreds of times slower to run (measured:
-# an 8-hinge chain stepped in 826 ms vs 1.5 ms). The flag only touches the CPU backend, so it is
-# harmless on a GPU; it must be set before JAX creates its CPU client, i.e. before first use.
-# jaxlib 0.11 dropped the flag, and XLA aborts on an unknown flag: add it only where it exists.
+
 def add_xla_flag(flag: str) -> None:
     """Appends `--name=value` to XLA_FLAGS unless the user's XLA_FLAGS already set that name."""
     name = flag.lstrip("-").split("=")[0]
@@ -24,6 +21,10 @@ def add_xla_flag(flag: str) -> None:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
 
 
+# XLA's CPU fusion emitters make MJX kinematic chains hundreds of times slower to run (measured:
+# an 8-hinge chain stepped in 826 ms vs 1.5 ms). The flag only touches the CPU backend, so it is
+# harmless on a GPU; it must be set before JAX creates its CPU client, i.e. before first use.
+# jaxlib 0.11 dropped the flag, and XLA aborts on an unknown flag: add it only where it exists.
 _JAXLIB = tuple(int(x) for x in importlib.metadata.version("jaxlib").split(".")[:2])
 if _JAXLIB < (0, 11):
     add_xla_flag("--xla_cpu_use_fusion_emitters=false")
