@@ -137,23 +137,29 @@ class FreshAutoResetWrapper(Wrapper):
             state.info["steps"] = jnp.where(state.done, 0, state.info["steps"])
         state = self.env.step(state.replace(done=jnp.zeros_like(state.done)), action)
         next_rng, reset_keys = jax.vmap(jax.random.split, out_axes=1)(state.info["reset_rng"])
-        fresh = self.env.reset(reset_keys)
+        state.info["reset_rng"] = next_rng
+        state.info["obs_before_reset"] = state.obs
 
-        def where_done(new, old):
-            done = jnp.reshape(state.done, state.done.shape + (1,) * (old.ndim - state.done.ndim))
-            return jnp.where(done > 0, new, old)
+        def reset_done(state: State) -> State:
+            fresh = self.env.reset(reset_keys)
 
-        env_info = {k: v for k, v in state.info.items() if k not in _WRAPPER_INFO_KEYS}
-        fresh_info = {k: fresh.info[k] for k in env_info}
-        info = dict(state.info)
-        info.update(jax.tree.map(where_done, fresh_info, env_info))
-        info["reset_rng"] = next_rng
-        info["obs_before_reset"] = state.obs
-        return state.replace(
-            pipeline_state=jax.tree.map(where_done, fresh.pipeline_state, state.pipeline_state),
-            obs=where_done(fresh.obs, state.obs),
-            info=info,
-        )
+            def where_done(new, old):
+                done = jnp.reshape(state.done, state.done.shape + (1,) * (old.ndim - state.done.ndim))
+                return jnp.where(done > 0, new, old)
+
+            env_info = {k: v for k, v in state.info.items() if k not in _WRAPPER_INFO_KEYS}
+            info = dict(state.info)
+            info.update(jax.tree.map(where_done, {k: fresh.info[k] for k in env_info}, env_info))
+            return state.replace(
+                pipeline_state=jax.tree.map(where_done, fresh.pipeline_state, state.pipeline_state),
+                obs=where_done(fresh.obs, state.obs),
+                info=info,
+            )
+
+        # A reset is a batched `mjx.forward`, and most steps end no episode (JACO's end only every
+        # `episode_length` steps, all together), so those skip it. Every env still splits its
+        # reset key each step: the states do not depend on which steps skipped.
+        return jax.lax.cond(jnp.any(state.done > 0), reset_done, lambda s: s, state)
 
 
 def wrap_for_training(env: MjxEnv) -> Env:

@@ -188,6 +188,20 @@ def test_batched_training_env_and_fresh_auto_reset():
     state = step(state, action)
     assert np.all(np.asarray(state.done) == 0.0) and np.all(np.asarray(state.info["steps"]) == 1)
 
+    # Staggered episodes: steps that end one, none and three of them. Exactly the done envs
+    # restart, each from the key it split off for this step; the others keep their stepped state.
+    state.info["steps"] = jnp.asarray([2, 0, 0, 0], state.info["steps"].dtype)
+    fresh_reset = jax.jit(train_env.env.reset)
+    for expected_done in ([1, 0, 0, 0], [0, 0, 0, 0], [0, 1, 1, 1]):
+        reset_keys = jax.vmap(jax.random.split)(state.info["reset_rng"])[:, 1]
+        state = step(state, action)
+        done = np.asarray(state.done) == 1.0
+        np.testing.assert_array_equal(done, np.asarray(expected_done, bool))
+        obs, stepped_obs = np.asarray(state.obs), np.asarray(state.info["obs_before_reset"])
+        np.testing.assert_array_equal(obs[~done], stepped_obs[~done])
+        np.testing.assert_array_equal(obs[done], np.asarray(fresh_reset(reset_keys).obs)[done])
+    assert step._cache_size() == 1
+
 
 def test_render_frame(env, jitted):
     reset, _, _ = jitted
