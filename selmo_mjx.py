@@ -109,10 +109,12 @@ class Args:
     traj_len: int = 50
     """Transitions per trajectory T (paper: 50)."""
     stagger_episodes: bool = True
-    """Start each actor's first episode at a random step of the time limit (its first episode is
-    shorter), as legged_gym does. Without it, actors that never terminate (JACO) all end their
-    episodes in the same iteration, so the bank gets one snapshot per num_envs episodes instead of
-    about one per 100."""
+    """Start each actor's first episode at a random multiple of traj_len steps into the time limit
+    (its first episode is shorter), as legged_gym staggers its time limits. Without it, actors
+    that never terminate (JACO) all end their episodes in the same iteration, so the bank gets one
+    snapshot per num_envs episodes instead of about one per 100. Multiples of traj_len keep every
+    time limit at a trajectory's end, as with the paper's one actor, so the other steps of an
+    iteration end no JACO episode and skip the auto-reset."""
     num_devices: int = 0
     """Devices to run data parallel on (0: all visible; 1: the single-device path). With D > 1
     each device runs num_envs/D actors, holds 1/D of each replay and samples batch_size/D items
@@ -714,7 +716,8 @@ def make_learner(args: Args, env) -> Learner:
         k_env, k_m, k_p, k_c, key = jax.random.split(key, 5)
         env_state = train_env.reset(jax.random.split(k_env, N))
         if args.stagger_episodes:
-            steps = jax.random.randint(jax.random.fold_in(k_env, 1), (N,), 0, env.episode_length)
+            offsets = jax.random.randint(jax.random.fold_in(k_env, 1), (N,), 0, max(env.episode_length // T, 1))
+            steps = offsets * T
             env_state = env_state.replace(info={**env_state.info, "steps": steps.astype(env_state.info["steps"].dtype)})
         o, a = jnp.zeros((obs_size,)), jnp.zeros((act_size,))
         model_params = world_model.init(k_m, o, a)

@@ -156,9 +156,9 @@ class FreshAutoResetWrapper(Wrapper):
                 info=info,
             )
 
-        # A reset is a batched `mjx.forward`, and most steps end no episode (JACO's end only every
-        # `episode_length` steps, all together), so those skip it. Every env still splits its
-        # reset key each step: the states do not depend on which steps skipped.
+        # A reset is a batched `mjx.forward`, and most steps end no episode (JACO never terminates,
+        # so its time limits fall only at trajectory ends, or all together), so those skip it.
+        # Every env still splits its reset key each step: the states do not depend on which skipped.
         return jax.lax.cond(jnp.any(state.done > 0), reset_done, lambda s: s, state)
 
 

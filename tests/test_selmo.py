@@ -241,9 +241,11 @@ def tiny(tmp_path_factory):
 def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
     args, env, learner = tiny
     ts = jax.device_put(learner.init(jax.random.PRNGKey(0)), jax.devices()[0])  # as train() does
-    # staggered time limits: each actor's first episode starts at a random step of the 20
+    # staggered time limits: each actor's first episode starts at a random multiple of T = 10
+    # steps into the 20, so time limits fall only at trajectory ends
     first = np.asarray(ts.env_state.info["steps"])
-    assert np.all((0 <= first) & (first < args.episode_length)) and len(set(first.tolist())) > 1, first
+    assert np.all((0 <= first) & (first < args.episode_length) & (first % args.traj_len == 0)), first
+    assert len(set(first.tolist())) > 1, first
     run = learner.iteration.lower(ts).compile()
     ts, m1 = run(ts)  # 4 trajectories < batch 8: collect only
     assert float(m1["perf/model_updates"]) == 0 and float(m1["perf/policy_updates"]) == 0
