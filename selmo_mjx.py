@@ -1452,8 +1452,10 @@ def train(args: Args, progress: bool = True) -> str:
                 writer.add_scalar(k, float(v), it)
             writer.add_scalar("charts/episodes", host["episodes"], it)
             writer.add_scalar("charts/env_steps", host["env_steps"], it)
-            writer.add_scalar("perf/env_steps_per_s", args.num_envs * args.traj_len / dt, it)
-            writer.add_scalar("perf/updates_per_s", (float(metrics["perf/model_updates"]) + float(metrics["perf/policy_updates"])) / dt, it)
+            sps = args.num_envs * args.traj_len / dt
+            ups = (float(metrics["perf/model_updates"]) + float(metrics["perf/policy_updates"])) / dt
+            writer.add_scalar("perf/env_steps_per_s", sps, it)
+            writer.add_scalar("perf/updates_per_s", ups, it)
             writer.add_scalar("perf/iteration_s", dt, it)
             if host["episodes"] // args.snapshot_every_episodes > max(host["last_snapshot_episodes"], 0) // args.snapshot_every_episodes:
                 snapshot(ts)
@@ -1461,7 +1463,7 @@ def train(args: Args, progress: bool = True) -> str:
                 checkpoint(ts)
             bar.update(min(host["episodes"], args.total_episodes) - bar.n)
             bar.set_postfix(it=it, ep_len=f"{float(metrics['charts/episode_length']):.0f}",
-                            r_cur=f"{float(metrics['curiosity/reward_mean']):.3f}", sps=f"{args.num_envs * args.traj_len / dt:.0f}")
+                            r_cur=f"{float(metrics['curiosity/reward_mean']):.3f}", sps=f"{sps:.0f}", ups=f"{ups:.1f}")
         if host["iteration"] != start_iteration or not resuming:
             checkpoint(ts)
     finally:
