@@ -103,9 +103,10 @@ class Args:
 
     # -- actors --
     num_envs: int = 1024
-    """Parallel actors N (the paper had one). 1024 fills a GPU's env throughput while each
-    iteration (N new trajectories) changes only ~2% of D_M (5e4) and the K = 512 learner steps per
-    iteration keep the policy at most one iteration (50 steps) behind its actors."""
+    """Parallel actors N (the paper had one). With 1024 each iteration (N new trajectories)
+    changes only ~2% of D_M (5e4) and the K = 512 learner steps per iteration keep the policy at
+    most one iteration (50 steps) behind its actors. 4096 is ~1.23x faster per env step on an H200
+    (BENCHMARKS.md) but replaces 8% of D_M per iteration, with 2048 learner steps between collects."""
     traj_len: int = 50
     """Transitions per trajectory T (paper: 50)."""
     stagger_episodes: bool = True
