@@ -53,6 +53,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import math
 import subprocess
 import time
 from typing import Any, NamedTuple, Optional, Sequence
@@ -1434,7 +1435,7 @@ def train(args: Args, progress: bool = True) -> str:
         return (host["episodes"] >= args.total_episodes or 0 < args.max_iterations <= host["iteration"]
                 or 0 < args.stop_after_s <= time.time() - t_invocation)
 
-    start_iteration = host["iteration"]
+    start_iteration, wall_time_before = host["iteration"], host["wall_time"]
     bar = tqdm(total=args.total_episodes, initial=min(host["episodes"], args.total_episodes), unit="ep",
                disable=not progress, dynamic_ncols=True)
     try:
@@ -1463,8 +1464,14 @@ def train(args: Args, progress: bool = True) -> str:
             if args.checkpoint_every and it % args.checkpoint_every == 0 and not done():
                 checkpoint(ts)
             bar.update(min(host["episodes"], args.total_episodes) - bar.n)
+            # tqdm's ETA assumes this iteration's episode count, far too many while OP3 still falls;
+            # the bound assumes full-length episodes from now on (exact for JACO, which never falls).
+            iterations_left = math.ceil(max(args.total_episodes - host["episodes"], 0) * env.episode_length
+                                        / (args.num_envs * args.traj_len))
+            seconds_per_iteration = (host["wall_time"] - wall_time_before) / (it - start_iteration)
             bar.set_postfix(it=it, ep_len=f"{float(metrics['charts/episode_length']):.0f}",
-                            r_cur=f"{float(metrics['curiosity/reward_mean']):.3f}", sps=f"{sps:.0f}", ups=f"{ups:.1f}")
+                            r_cur=f"{float(metrics['curiosity/reward_mean']):.3f}", sps=f"{sps:.0f}", ups=f"{ups:.1f}",
+                            eta_max=tqdm.format_interval(iterations_left * seconds_per_iteration))
         if host["iteration"] != start_iteration or not resuming:
             checkpoint(ts)
     finally:
