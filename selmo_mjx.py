@@ -1455,9 +1455,11 @@ def train(args: Args, progress: bool = True) -> str:
             writer.add_scalar("charts/episodes", host["episodes"], it)
             writer.add_scalar("charts/env_steps", host["env_steps"], it)
             sps = args.num_envs * args.traj_len / dt
-            ups = (float(metrics["perf/model_updates"]) + float(metrics["perf/policy_updates"])) / dt
+            # The two learners apart: their summed rate, logged until 2026-12-17, was misread as each one's.
+            model_ups, policy_ups = float(metrics["perf/model_updates"]) / dt, float(metrics["perf/policy_updates"]) / dt
             writer.add_scalar("perf/env_steps_per_s", sps, it)
-            writer.add_scalar("perf/updates_per_s", ups, it)
+            writer.add_scalar("perf/model_updates_per_s", model_ups, it)
+            writer.add_scalar("perf/policy_updates_per_s", policy_ups, it)
             writer.add_scalar("perf/iteration_s", dt, it)
             if host["episodes"] // args.snapshot_every_episodes > max(host["last_snapshot_episodes"], 0) // args.snapshot_every_episodes:
                 snapshot(ts)
@@ -1470,7 +1472,7 @@ def train(args: Args, progress: bool = True) -> str:
                                         / (args.num_envs * args.traj_len))
             seconds_per_iteration = (host["wall_time"] - wall_time_before) / (it - start_iteration)
             bar.set_postfix(it=it, ep_len=f"{float(metrics['charts/episode_length']):.0f}",
-                            r_cur=f"{float(metrics['curiosity/reward_mean']):.3f}", sps=f"{sps:.0f}", ups=f"{ups:.1f}",
+                            r_cur=f"{float(metrics['curiosity/reward_mean']):.3f}", sps=f"{sps:.0f}", ups=f"{model_ups:.0f}+{policy_ups:.0f}",
                             eta_max=tqdm.format_interval(iterations_left * seconds_per_iteration))
         if host["iteration"] != start_iteration or not resuming:
             checkpoint(ts)

@@ -303,7 +303,8 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, tmp_path):
     # Smoke: checkpoint, TensorBoard scalars, a bank whose snapshots run under vmap.
     tags = set(common.read_scalars(full))
     for tag in ("losses/model_loss", "losses/critic_loss", "curiosity/reward_mean", "mpo/temperature",
-                "charts/episodes", "charts/episode_length", "perf/env_steps_per_s", "perf/updates_per_s",
+                "charts/episodes", "charts/episode_length", "perf/env_steps_per_s",
+                "perf/model_updates_per_s", "perf/policy_updates_per_s",
                 "task/walk_forward_return", "task/walk_backward_return", "timeline/walk_forward_return"):
         assert tag in tags, tag
     bank = S.load_bank(os.path.join(full, "bank"), expected_env="op3")
