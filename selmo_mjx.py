@@ -407,18 +407,20 @@ def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount)
     a_t); `c[t]` = lambda min(1, pi/mu) at step t; `episode_end[t]` = the episode ended at step t
     (termination or truncation): s_{t+1} then belongs to a new episode, so the trace is cut there.
     Terminal steps never bootstrap; truncated ones bootstrap from V(s'_t).
+
+    The recursion is affine, G_t = a_t + b_t G_{t+1} (G_T = 0), so it runs as a parallel scan over
+    the composed maps in log2(T) rounds: a sequential lax.scan cost T rounds of tiny kernels, most
+    of the critic step's launches on a GPU (profile in BENCHMARKS.md).
     """
+    shift = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])  # noqa: E731  (x_{t+1}, 0 at T)
+    keep = discount * (1.0 - terminal)
+    b = keep * (1.0 - episode_end) * shift(c)
+    a = reward + keep * v_next - b * shift(q_taken)
 
-    def step(carry, x):
-        g_next, q_next, c_next = carry
-        r, term, end, q, v, c_t = x
-        trace = (1.0 - end) * c_next * (g_next - q_next)
-        g = r + discount * (1.0 - term) * (v + trace)
-        return (g, q, c_t), g
+    def compose(later, earlier):  # (f_t o f_{t+1} o ...)(x) = a + b x
+        return earlier[0] + earlier[1] * later[0], earlier[1] * later[1]
 
-    zero = jnp.zeros((), reward.dtype)
-    _, g = jax.lax.scan(step, (zero, zero, zero), (reward, terminal, episode_end, q_taken, v_next, c), reverse=True)
-    return g
+    return jax.lax.associative_scan(compose, (a, b), reverse=True)[0]
 
 
 def value_rows(obs, next_obs, truncation, one_truncation_per_trajectory: bool):

@@ -116,6 +116,27 @@ def test_retrace_by_hand():
     np.testing.assert_allclose(S.trace_coefficients(jnp.log(jnp.array([2.0, 0.5])), 0.95), [0.95, 0.475], rtol=1e-6)
 
 
+def test_retrace_parallel_scan_equals_the_backward_loop():
+    """At the paper's T = 50, with episodes ending (terminations and truncations) mid-trajectory:
+    the parallel scan gives the recursion's values, computed here step by step in float64."""
+    rng = np.random.default_rng(0)
+    T, g = 50, 0.99
+    r, q, v = (rng.normal(size=(4, T)) for _ in range(3))
+    c = 0.95 * np.minimum(1.0, rng.lognormal(size=(4, T)))
+    end = (rng.random((4, T)) < 0.1).astype(float)
+    term = end * (rng.random((4, T)) < 0.5)
+    expected = np.zeros((4, T))
+    for i in range(4):
+        nxt = 0.0
+        for t in reversed(range(T)):
+            trace = 0.0 if t == T - 1 else (1 - end[i, t]) * c[i, t + 1] * (nxt - q[i, t + 1])
+            nxt = expected[i, t] = r[i, t] + g * (1 - term[i, t]) * (v[i, t] + trace)
+    args = (jnp.asarray(x, jnp.float32) for x in (r, term, end, q, v, c))
+    got = jax.vmap(S.retrace_targets, in_axes=(0, 0, 0, 0, 0, 0, None))(*args, g)
+    assert 0 < end.sum() and 0 < term.sum() < end.sum()
+    np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-5, atol=1e-5)
+
+
 # ---------------------------------------------------------------------------------------------
 # World model and curiosity reward
 # ---------------------------------------------------------------------------------------------
