@@ -251,6 +251,49 @@ def test_cube_on_a_slanted_wall_slides_back_into_the_bin(env, train, first_state
     np.testing.assert_allclose(blue, np.tile([-0.08, -0.08, 0.025], (N_ENVS, 1)), atol=2e-3)
 
 
+def test_a_scripted_grasp_lifts_the_red_cube(env, train, first_state):
+    """The hand can hold and raise a cube in MJX, and lift_red then fires: SelMo's JACO run found no
+    lift (RESULTS.md), so the physics must allow one. A Jacobian controller (from C MuJoCo, on env
+    0's state) lowers the open hand onto the red cube, closes the fingers, and raises it 0.2 m."""
+    _, _, step = train
+    m = env.mj_model
+    site, red = m.site("pinchsite").id, slice(9, 12)
+    half = env._cube_half
+    d = _c_data(env, _home(env))
+    above = d.site_xpos[site].copy()
+    qpos = _home(env)
+    qpos[9:16] = [above[0], above[1], half, 1, 0, 0, 0]  # red right under the pinch site
+    qpos[16:23] = [above[0] + 0.12, above[1] + 0.12, half, 1, 0, 0, 0]
+    state = _with_qpos(first_state, qpos)
+    hand_down = _c_data(env, qpos).site_xmat[site].reshape(3, 3).copy()
+    jac_pos, jac_rot = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+
+    def action(target, fingers):  # pinch site to `target` at <= 0.1 m/s, hand kept pointing down
+        d = _c_data(env, np.asarray(state.pipeline_state.qpos[0]), np.asarray(state.pipeline_state.qvel[0]))
+        mujoco.mj_jacSite(m, d, jac_pos, jac_rot, site)
+        rot = d.site_xmat[site].reshape(3, 3)
+        twist = np.concatenate([np.clip(2.0 * (target - d.site_xpos[site]), -0.1, 0.1),
+                                sum(np.cross(rot[:, i], hand_down[:, i]) for i in range(3))])
+        dq = np.linalg.lstsq(np.vstack([jac_pos[:, :6], jac_rot[:, :6]]), twist, rcond=None)[0]
+        a = np.concatenate([np.clip(dq / env._vmax[:6], -1, 1), np.full(3, fingers)])
+        return jnp.asarray(np.tile(a, (N_ENVS, 1)), jnp.float32)
+
+    lifted = []
+    for target, fingers, steps in [(qpos[9:12], -1.0, 60),  # descend, fingers open
+                                   (None, 1.0, 20),  # close where the hand is
+                                   (np.array([above[0], above[1], half + 0.2]), 1.0, 60)]:  # raise
+        hold = target is None
+        for _ in range(steps):
+            goal = np.asarray(state.pipeline_state.site_xpos[0, site]) if hold else target
+            state = step(_no_reset(state), action(goal, fingers))
+            lifted.append(np.asarray(state.metrics["lift_red"]))
+    lifted = np.array(lifted)
+    assert not lifted[:80].any()  # not before the hand closes and rises
+    assert lifted[-20:].all(), lifted[-20:]  # held 0.2 m up for the last second, in every env
+    cubes = np.asarray(state.pipeline_state.qpos)
+    assert np.all(cubes[:, red][:, 2] > half + 0.15) and np.all(np.abs(cubes[:, 18] - half) < 2e-3)
+
+
 def test_no_early_termination_and_fresh_auto_reset(env, train, first_state):
     _, reset, step = train
     first_obs = np.asarray(first_state.obs)
