@@ -1474,7 +1474,8 @@ def train(args: Args, progress: bool = True) -> str:
                                         / (args.num_envs * args.traj_len))
             seconds_per_iteration = (host["wall_time"] - wall_time_before) / (it - start_iteration)
             bar.set_postfix(it=it, ep_len=f"{float(metrics['charts/episode_length']):.0f}",
-                            r_cur=f"{float(metrics['curiosity/reward_mean']):.3f}", sps=f"{sps:.0f}", ups=f"{model_ups:.0f}+{policy_ups:.0f}",
+                            r_cur=f"{float(metrics['curiosity/reward_mean']):.3f}", sps=f"{sps:.0f}",
+                            ups=f"{model_ups:.0f}+{policy_ups:.0f}",
                             eta_max=tqdm.format_interval(iterations_left * seconds_per_iteration))
         if host["iteration"] != start_iteration or not resuming:
             checkpoint(ts)

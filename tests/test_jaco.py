@@ -259,8 +259,7 @@ def test_a_scripted_grasp_lifts_the_red_cube(env, train, first_state):
     m = env.mj_model
     site, red = m.site("pinchsite").id, slice(9, 12)
     half = env._cube_half
-    d = _c_data(env, _home(env))
-    above = d.site_xpos[site].copy()
+    above = _c_data(env, _home(env)).site_xpos[site].copy()
     qpos = _home(env)
     qpos[9:16] = [above[0], above[1], half, 1, 0, 0, 0]  # red right under the pinch site
     qpos[16:23] = [above[0] + 0.12, above[1] + 0.12, half, 1, 0, 0, 0]
