@@ -3,6 +3,7 @@ Behaviour", Fig 5; Wulfmeier et al. 2019, "Regularized Hierarchical Policy Optim
 
     python rhpo_mjx.py --bank runs/jaco__selmo__1__1700000000 --phase mid      # 5 mid snapshots
     python rhpo_mjx.py --phase none                                            # no-skill baseline
+    python rhpo_mjx.py --bank runs/jaco__selmo__1__1700000000 --num-seeds 5    # seeds 1-5 in one process
     python rhpo_mjx.py --resume runs/jaco__rhpo_mid__1__1700000001            # continue exactly
     python common.py plot-curves --out fig5.png mid=runs/a,runs/b none=runs/c sacx=runs/d
 
@@ -38,7 +39,8 @@ Choices (also in `Args` docstrings): eps_cat = 1e-4 (see `epsilon_categorical`);
 most likely component's mean (see `eval_policy`); trainable component at index 0.
 
 One jitted `iteration`: T-step collection in all envs, FIFO insert, K learner steps in a lax.scan
-(K = num_envs * samples_per_insert / batch_size); state donated. TensorBoard always, W&B with --track,
+(K = num_envs * samples_per_insert / batch_size); state donated. With --num-seeds S the learners are
+vmapped over seeds and the S * num_envs envs step as one batch. TensorBoard always, W&B with --track,
 tqdm with env steps/s, updates/s and ETA, learning-curve CSV (common.LEARNING_CURVE_CSV) in the run
 directory, orbax checkpoints of the full state (replay, envs, RNG) that resume exactly.
 """
@@ -88,6 +90,12 @@ class Args:
     """Name of the experiment, part of the run directory; None = f"rhpo_{phase}"."""
     seed: int = 1
     """Seed of networks, env resets, sampling, and (unless --skill-seed) the snapshot draw."""
+    num_seeds: int = 1
+    """Train seeds seed, seed+1, ..., seed+num_seeds-1 side by side in this one process (paper
+    Fig 5: 5 seeds). Each seed has its own skills, networks, replay and envs and its own run
+    directory, written as a single-seed run would be (its checkpoint resumes as one); the learners
+    are batched with jax.vmap and all seeds' envs step as one batch. Evaluation rollouts of all
+    seeds start from the first seed's evaluation key (common random starts)."""
     run_root: str = "runs"
     """Folder of the run directories runs/{env}__{exp_name}__{seed}__{int(time)}."""
     track: bool = False
@@ -229,7 +237,7 @@ _NOT_COMPUTATION = set(RUN_LENGTH_FLAGS) | {"exp_name", "seed", "run_root", "res
 
 def validate_args(args: Args) -> None:
     """One-line ValueError for settings that cannot run."""
-    for name in ["num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "max_samples_per_traj",
+    for name in ["num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "max_samples_per_traj",
                  "num_action_samples", "target_update_period", "eval_every", "eval_rollouts"]:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -246,6 +254,9 @@ def validate_args(args: Args) -> None:
                          f"--replay-size {args.replay_size}")
     if args.checkpoint_every < 0:
         raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
+        raise ValueError("--track logs one W&B run per process: use --num-seeds 1 with --track "
+                         "(TensorBoard gets every seed's logs either way)")
     for phase in ("early", "mid", "late"):
         lo, hi = getattr(args, phase)
         if not 0 <= lo < hi:
@@ -585,8 +596,11 @@ def replay_sample(replay: Replay, key, batch_size: int, max_samples: int):
 # Training state, learner step, the jitted iteration
 # =============================================================================================
 class TrainState(NamedTuple):
+    """Every seed's state: leaves lead with the seed axis [S], except `env_state`, whose leaves lead
+    with [S * N] (all seeds' envs are one batch, so the auto-reset's skip stays a lax.cond)."""
+
     env_state: Any
-    ep_return: jax.Array  # [N] running task return
+    ep_return: jax.Array  # [S, N] running task return
     params: Any  # {"high", "comp"}: the trainable parts
     target_params: Any
     critic_params: Any
@@ -732,9 +746,12 @@ def _build(args: Args, spec: Spec):
     nets = make_nets(args, spec)
     policy_tx, critic_tx, dual_tx = _optimizers(args)
     learner_step = make_learner_step(args, spec, nets)
-    N, T, K = args.num_envs, args.traj_len, learner_steps(args)
+    S, N, T, K = args.num_seeds, args.num_envs, args.traj_len, learner_steps(args)
 
-    def init(key, frozen) -> TrainState:
+    def per_seed(x):  # [S * N, ...] -> [S, N, ...]
+        return x.reshape((S, N) + x.shape[1:])
+
+    def init_seed(key, frozen) -> TrainState:
         k_env, k_net, key = jax.random.split(key, 3)
         env_state = train_env.reset(jax.random.split(k_env, N))
         params, critic_params, duals = init_learner_params(args, spec, nets, k_net)
@@ -745,33 +762,42 @@ def _build(args: Args, spec: Spec):
                           policy_tx.init(params), critic_tx.init(critic_params), duals, dual_tx.init(duals),
                           replay_init(args.replay_size, traj), jnp.zeros((), jnp.int32), key)
 
+    def init(keys, frozen) -> TrainState:
+        """keys [S, 2]: one PRNG key per seed; frozen: the seeds' skills stacked [S, K, ...] or None."""
+        ts = jax.vmap(init_seed)(keys, frozen)
+        return ts._replace(env_state=jax.tree.map(lambda x: x.reshape((S * N,) + x.shape[2:]), ts.env_state))
+
+    def act(params, frozen, obs, key):  # one seed's behaviour mixture on its N observations
+        logits, means, stds = mixture(nets, params, frozen, obs)
+        action, comp = mixture_sample(key, logits, means, stds)
+        return action, comp, mixture_log_prob(action, logits, means, stds)
+
     def collect(ts: TrainState):
-        key, k_steps = jax.random.split(ts.key)
+        key, k_steps = jnp.moveaxis(jax.vmap(jax.random.split)(ts.key), 1, 0)  # each [S, 2]
+        step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, T))(k_steps), 0, 1)  # [T, S, 2]
 
         def step(carry, k):
             env_state, ep_ret, fin = carry
-            obs = env_state.obs
-            logits, means, stds = mixture(nets, ts.params, ts.frozen, obs)
-            action, comp = mixture_sample(k, logits, means, stds)
-            logp = mixture_log_prob(action, logits, means, stds)
-            nxt = train_env.step(env_state, jnp.clip(action, -1.0, 1.0))
-            done = nxt.done.astype(jnp.float32)
-            trunc = nxt.info["truncation"].astype(jnp.float32)
-            reward = nxt.metrics[args.task].astype(jnp.float32)
+            obs = per_seed(env_state.obs)
+            action, comp, logp = jax.vmap(act)(ts.params, ts.frozen, obs, k)
+            nxt = train_env.step(env_state, jnp.clip(action.reshape((S * N, -1)), -1.0, 1.0))
+            done = per_seed(nxt.done.astype(jnp.float32))
+            trunc = per_seed(nxt.info["truncation"].astype(jnp.float32))
+            reward = per_seed(nxt.metrics[args.task].astype(jnp.float32))
             ep_ret = ep_ret + reward
-            fin = dict(episodes=fin["episodes"] + jnp.sum(done), returns=fin["returns"] + jnp.sum(ep_ret * done))
-            tr = dict(obs=obs, action=action, logp=logp, next_obs=nxt.info["obs_before_reset"], reward=reward,
-                      terminal=done * (1.0 - trunc), done=done, component=comp.astype(jnp.int32))
+            fin = dict(episodes=fin["episodes"] + jnp.sum(done, axis=1),
+                       returns=fin["returns"] + jnp.sum(ep_ret * done, axis=1))
+            tr = dict(obs=obs, action=action, logp=logp, next_obs=per_seed(nxt.info["obs_before_reset"]),
+                      reward=reward, terminal=done * (1.0 - trunc), done=done, component=comp.astype(jnp.int32))
             return (nxt, ep_ret * (1.0 - done), fin), tr
 
-        fin0 = dict(episodes=jnp.zeros(()), returns=jnp.zeros(()))
-        (env_state, ep_ret, fin), traj = jax.lax.scan(step, (ts.env_state, ts.ep_return, fin0),
-                                                      jax.random.split(k_steps, T))
-        traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)  # [T, N] -> [N, T]
+        fin0 = dict(episodes=jnp.zeros((S,)), returns=jnp.zeros((S,)))
+        (env_state, ep_ret, fin), traj = jax.lax.scan(step, (ts.env_state, ts.ep_return, fin0), step_keys)
+        traj = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 2), traj)  # [T, S, N, ...] -> [S, N, T, ...]
         return ts._replace(env_state=env_state, ep_return=ep_ret, key=key), traj, fin
 
-    def iteration(ts: TrainState):
-        ts, traj, fin = collect(ts)
+    def learn(ts: TrainState, traj, fin):
+        """One seed: FIFO insert of its N trajectories, K learner steps, the iteration's metrics."""
         key, k_learn = jax.random.split(ts.key)
         ts = ts._replace(key=key, replay=replay_insert(ts.replay, traj))
         ts, (ok, stats) = jax.lax.scan(learner_step, ts, jax.random.split(k_learn, K))
@@ -787,6 +813,13 @@ def _build(args: Args, spec: Spec):
         for c in range(spec.num_skills + 1):
             metrics[f"acting/fraction_{'task' if c == 0 else f'skill{c}'}"] = jnp.mean(traj["component"] == c)
         return ts, metrics
+
+    def iteration(ts: TrainState):
+        """Collection in all seeds' envs, then each seed's learner (vmapped); metrics lead with [S]."""
+        ts, traj, fin = collect(ts)
+        # The learners never read the envs: vmap them without the flat env batch.
+        learners, metrics = jax.vmap(learn)(ts._replace(env_state=None), traj, fin)
+        return learners._replace(env_state=ts.env_state), metrics
 
     def eval_policy(p, obs):
         """Deterministic action for ONE observation; p = {"params": trainable, "frozen": skills}."""
@@ -888,8 +921,21 @@ def _tree_digest(tree) -> str:
     return h.hexdigest()[:16]
 
 
+def seed_state(ts: TrainState, i: int, num_envs: int) -> TrainState:
+    """Seed i of a several-seed state, shaped as a one-seed state (what its checkpoint holds)."""
+    env_state = jax.tree.map(lambda x: x[i * num_envs:(i + 1) * num_envs], ts.env_state)
+    return jax.tree.map(lambda x: x[i:i + 1], ts._replace(env_state=None))._replace(env_state=env_state)
+
+
+def stack_skills(skills: Sequence[Skills]):
+    """The seeds' frozen snapshot params stacked [S, K, ...] (None without skills)."""
+    if skills[0].params is None:
+        return None
+    return jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *[sk.params for sk in skills])
+
+
 def train(args: Args, progress: bool = True) -> str:
-    """Run (or resume) an RHPO experiment; returns its run directory."""
+    """Run (or resume) an RHPO experiment; returns its (first seed's) run directory."""
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
@@ -900,74 +946,93 @@ def train(args: Args, progress: bool = True) -> str:
         args = dataclasses.replace(args, exp_name=f"rhpo_{args.phase}")
     validate_args(args)
     env = make_env(args)  # unknown env / bad override -> ValueError
-    skills = load_skills(args, env.observation_size, env.action_size)
-    spec = make_spec(args, env, skills)
+    # Each seed as a run of its own: its config (what a resume of its directory reads) and skills.
+    seed_args = [dataclasses.replace(args, seed=args.seed + i, num_seeds=1) for i in range(args.num_seeds)]
+    skills = [load_skills(a, env.observation_size, env.action_size) for a in seed_args]
+    spec = make_spec(args, env, skills[0])
     fns = build(args, spec)
     if resuming:
-        run_dir = args.resume
+        run_dirs = [args.resume]
     else:
-        run_dir = os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
-        if os.path.exists(run_dir):
-            raise ValueError(f"run directory {run_dir} exists; wait a second or change --exp-name")
-        os.makedirs(run_dir)
-        common.atomic_write_text(os.path.join(run_dir, "config.json"), json.dumps(dataclasses.asdict(args), indent=2))
-        common.atomic_write_text(os.path.join(run_dir, "skills.json"), json.dumps(dict(
-            bank=skills.bank_path and os.path.abspath(skills.bank_path), phase=args.phase,
-            interval=list(phase_interval(args)) if args.phase != "none" else None,
-            indices=list(skills.indices), episodes=list(skills.episodes), digest=_tree_digest(skills.params)), indent=2))
+        stamp = int(time.time())
+        run_dirs = [os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{a.seed}__{stamp}") for a in seed_args]
+        for run_dir in run_dirs:
+            if os.path.exists(run_dir):
+                raise ValueError(f"run directory {run_dir} exists; wait a second or change --exp-name")
+        for run_dir, a, sk in zip(run_dirs, seed_args, skills):
+            os.makedirs(run_dir)
+            common.atomic_write_text(os.path.join(run_dir, "config.json"), json.dumps(dataclasses.asdict(a), indent=2))
+            common.atomic_write_text(os.path.join(run_dir, "skills.json"), json.dumps(dict(
+                bank=sk.bank_path and os.path.abspath(sk.bank_path), phase=args.phase,
+                interval=list(phase_interval(args)) if args.phase != "none" else None,
+                indices=list(sk.indices), episodes=list(sk.episodes), digest=_tree_digest(sk.params)), indent=2))
     config = {k: v for k, v in dataclasses.asdict(args).items() if k != "resume"}
 
-    frozen = None if skills.params is None else jax.tree.map(jnp.asarray, skills.params)
-    ts = fns["init"](jax.random.PRNGKey(args.seed), frozen)
-    host = dict(iteration=0, env_steps=0, episodes=0, wall_time=0.0, rows=[],
+    keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
+    ts = fns["init"](keys, stack_skills(skills))
+    host = dict(iteration=0, env_steps=0, wall_time=0.0, episodes=[0] * args.num_seeds,
+                rows=[[] for _ in seed_args],
                 eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 7)).tolist())
     if resuming:
-        ts, host = restore_checkpoint(run_dir, ts)
-        if _tree_digest(ts.frozen) != _tree_digest(skills.params):
-            raise ValueError(f"the bank's snapshots {list(skills.indices)} differ from the skills {run_dir} was "
-                             "trained with (bank changed or moved?)")
+        ts, saved = restore_checkpoint(run_dirs[0], ts)
+        host.update(saved, episodes=[saved["episodes"]], rows=[saved["rows"]])
+        if _tree_digest(jax.tree.map(lambda x: x[0], ts.frozen)) != _tree_digest(skills[0].params):
+            raise ValueError(f"the bank's snapshots {list(skills[0].indices)} differ from the skills {run_dirs[0]} "
+                             "was trained with (bank changed or moved?)")
 
     if args.track:
         import wandb
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=config,
-                   name=os.path.basename(run_dir), save_code=True, resume="allow")
-    writer = SummaryWriter(run_dir)
+                   name=os.path.basename(run_dirs[0]), save_code=True, resume="allow")
+    writers = [SummaryWriter(d) for d in run_dirs]
     if not resuming:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in config.items()))
-        writer.add_text("skills", f"phase {args.phase}, bank positions {list(skills.indices)}, "
-                                  f"episodes {list(skills.episodes)}")
+        together = f" (trained in one process with seeds {[a.seed for a in seed_args]})" if args.num_seeds > 1 else ""
+        for w, a, sk in zip(writers, seed_args, skills):
+            w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
+                f"|{k}|{v}|" for k, v in {**config, "seed": a.seed}.items()) + together)
+            w.add_text("skills", f"phase {args.phase}, bank positions {list(sk.indices)}, episodes {list(sk.episodes)}")
 
-    steps_per_iter = args.num_envs * args.traj_len
+    steps_per_iter = args.num_envs * args.traj_len  # per seed
     total_iters = math.ceil(args.total_env_steps / steps_per_iter)
     K = fns["learner_steps"]
     t0 = time.time()
     if "compiled" not in fns:  # compile once per process and config, outside the timed loop
         fns["compiled"] = fns["iteration"].lower(ts).compile()
     iteration_fn = fns["compiled"]
-    writer.add_scalar("perf/compile_s", time.time() - t0, host["iteration"])
-    print(f"run {run_dir}: phase {args.phase}, skills at episodes {list(skills.episodes)}, {args.num_envs} envs x "
-          f"T={args.traj_len}, {K} learner steps/iteration, {total_iters} iterations", file=sys.stderr)
+    for w in writers:
+        w.add_scalar("perf/compile_s", time.time() - t0, host["iteration"])
+    for run_dir, sk in zip(run_dirs, skills):
+        print(f"run {run_dir}: phase {args.phase}, skills at episodes {list(sk.episodes)}", file=sys.stderr)
+    print(f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, {K} learner steps per seed and "
+          f"iteration, {total_iters} iterations", file=sys.stderr)
 
     def evaluate(ts):
         key, k_eval = jax.random.split(jnp.asarray(host["eval_key"], jnp.uint32))
         host["eval_key"] = np.asarray(key).tolist()
-        p = jax.tree.map(lambda x: x[None], {"params": ts.params, "frozen": ts.frozen})
-        res = common.evaluate_policies(fns["env"], fns["eval_policy"], p, k_eval, args.eval_rollouts)
-        row = dict(env_steps=host["env_steps"], episodes=host["episodes"],
-                   eval_return_mean=float(res[f"{args.task}_mean"][0]), eval_return_std=float(res[f"{args.task}_std"][0]),
-                   wall_time=round(host["wall_time"], 3))
-        host["rows"].append(row)
-        common.write_learning_curve_csv(os.path.join(run_dir, common.LEARNING_CURVE_CSV), host["rows"])
-        for t in fns["env"].task_names:
-            writer.add_scalar(f"eval/{t}_return_mean", float(res[f"{t}_mean"][0]), host["env_steps"])
-        writer.add_scalar(f"eval/{args.task}_return_std", row["eval_return_std"], host["env_steps"])
-        return row
+        res = common.evaluate_policies(fns["env"], fns["eval_policy"], {"params": ts.params, "frozen": ts.frozen},
+                                       k_eval, args.eval_rollouts)
+        for i, (run_dir, w) in enumerate(zip(run_dirs, writers)):
+            row = dict(env_steps=host["env_steps"], episodes=host["episodes"][i],
+                       eval_return_mean=float(res[f"{args.task}_mean"][i]),
+                       eval_return_std=float(res[f"{args.task}_std"][i]), wall_time=round(host["wall_time"], 3))
+            host["rows"][i].append(row)
+            common.write_learning_curve_csv(os.path.join(run_dir, common.LEARNING_CURVE_CSV), host["rows"][i])
+            for t in fns["env"].task_names:
+                w.add_scalar(f"eval/{t}_return_mean", float(res[f"{t}_mean"][i]), host["env_steps"])
+            w.add_scalar(f"eval/{args.task}_return_std", row["eval_return_std"], host["env_steps"])
+        return float(np.mean(res[f"{args.task}_mean"]))
+
+    def save(it):
+        for i, run_dir in enumerate(run_dirs):
+            meta = dict(host, episodes=host["episodes"][i], rows=host["rows"][i])
+            save_checkpoint(run_dir, it, seed_state(ts, i, args.num_envs), meta)
 
     start_iteration = host["iteration"]
-    bar = tqdm(total=total_iters * steps_per_iter, initial=min(host["iteration"], total_iters) * steps_per_iter,
+    bar = tqdm(total=total_iters * steps_per_iter * args.num_seeds,
+               initial=min(host["iteration"], total_iters) * steps_per_iter * args.num_seeds,
                unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
-    last_row = host["rows"][-1] if host["rows"] else None
+    last_return = host["rows"][0][-1]["eval_return_mean"] if host["rows"][0] else None
     try:
         while host["iteration"] < total_iters:
             t_start = time.time()
@@ -976,33 +1041,36 @@ def train(args: Args, progress: bool = True) -> str:
             dt = time.time() - t_start
             host["iteration"] += 1
             host["env_steps"] += steps_per_iter
-            host["episodes"] += int(round(float(metrics["charts/episodes_this_iter"])))
             host["wall_time"] += dt
             it, x = host["iteration"], host["env_steps"]
-            updates = float(metrics["perf/learner_updates"])
-            for k, v in metrics.items():
-                writer.add_scalar(k, float(v), x)
-            writer.add_scalar("charts/episodes", host["episodes"], x)
-            writer.add_scalar("perf/env_steps_per_s", steps_per_iter / dt, x)
-            writer.add_scalar("perf/updates_per_s", updates / dt, x)
-            writer.add_scalar("perf/iteration_s", dt, x)
+            updates = float(np.sum(metrics["perf/learner_updates"]))  # all seeds'
+            for i, w in enumerate(writers):
+                host["episodes"][i] += int(round(float(metrics["charts/episodes_this_iter"][i])))
+                for k, v in metrics.items():
+                    w.add_scalar(k, float(v[i]), x)
+                w.add_scalar("charts/episodes", host["episodes"][i], x)
+                # throughput of the whole process (all seeds), the number a user compares
+                w.add_scalar("perf/env_steps_per_s", steps_per_iter * args.num_seeds / dt, x)
+                w.add_scalar("perf/updates_per_s", updates / dt, x)
+                w.add_scalar("perf/iteration_s", dt, x)
             if it == 1 or it % args.eval_every == 0 or it == total_iters:
-                last_row = evaluate(ts)
+                last_return = evaluate(ts)
             if args.checkpoint_every and it % args.checkpoint_every == 0 and it < total_iters:
-                save_checkpoint(run_dir, it, ts, host)
-            bar.update(steps_per_iter)
-            bar.set_postfix(sps=f"{steps_per_iter / dt:.0f}", ups=f"{updates / dt:.1f}", ep=host["episodes"],
-                            ret=f"{last_row['eval_return_mean']:.1f}" if last_row else "-")
+                save(it)
+            bar.update(steps_per_iter * args.num_seeds)
+            bar.set_postfix(sps=f"{steps_per_iter * args.num_seeds / dt:.0f}", ups=f"{updates / dt:.1f}",
+                            ep=host["episodes"][0], ret="-" if last_return is None else f"{last_return:.1f}")
         if host["iteration"] != start_iteration or not resuming:
-            save_checkpoint(run_dir, host["iteration"], ts, host)
+            save(host["iteration"])
     finally:
         bar.close()
-        writer.close()
+        for w in writers:
+            w.close()
         if args.track:
             import wandb
 
             wandb.finish()
-    return run_dir
+    return run_dirs[0]
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:

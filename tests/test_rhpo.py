@@ -203,6 +203,14 @@ def test_wrong_env_and_damaged_bank_refused(tmp_path, capsys):
     assert msg.startswith("rhpo_mjx.py: error:") and "op3" in msg and "\n" not in msg
 
 
+def test_bad_seed_counts_refused_before_a_run_dir_is_made(tmp_path):
+    for argv, match in [(["--num-seeds", "0"], "--num-seeds must be positive"),
+                        (["--num-seeds", "2", "--track"], "use --num-seeds 1 with --track")]:
+        with pytest.raises(SystemExit, match=match):
+            rh.main(["--phase", "none", "--run-root", str(tmp_path), *argv])
+    assert os.listdir(tmp_path) == []
+
+
 # -- JACO smoke run and resume ------------------------------------------------------------------------
 def _tiny(tmp_path, bank, **kw):
     base = dict(env="jaco", task="lift_red", bank=bank, phase="early", early=(0, 1000), num_skills=2,
@@ -213,23 +221,33 @@ def _tiny(tmp_path, bank, **kw):
     return rh.Args(**base)
 
 
-def _final_state(run_dir, args):
+def _final_state(run_dir):
+    """The latest checkpoint of one seed's run directory, without the leading seed axis (of size 1)."""
+    with open(os.path.join(run_dir, "config.json")) as f:
+        args = rh.Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.load(f).items()})
     env = rh.make_env(args)
     skills = rh.load_skills(args, OBS, ACT)
     fns = rh.build(args, rh.make_spec(args, env, skills))
-    template = fns["init"](jax.random.PRNGKey(0), jax.tree.map(jnp.asarray, skills.params))
-    return rh.restore_checkpoint(run_dir, template), skills
+    template = fns["init"](jax.random.PRNGKey(0)[None], rh.stack_skills([skills]))
+    state, host = rh.restore_checkpoint(run_dir, template)
+    return (jax.tree.map(lambda x: x[0], state._replace(env_state=None))._replace(env_state=state.env_state), host), skills
 
 
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory, bank):
-    args = _tiny(tmp_path_factory.mktemp("full"), bank, exp_name="full")
+    """Seeds 1 and 2 trained side by side in one process (--num-seeds 2)."""
+    args = _tiny(tmp_path_factory.mktemp("full"), bank, exp_name="full", num_seeds=2)
     return args, rh.train(args, progress=False)
 
 
 def test_smoke_run_writes_learning_curve(full_run):
     args, run_dir = full_run
     assert os.path.basename(run_dir).startswith("jaco__full__1__")
+    seed2_dir = run_dir.replace("__full__1__", "__full__2__")
+    for seed, d in [(1, run_dir), (2, seed2_dir)]:  # each seed's directory is a one-seed run's
+        with open(os.path.join(d, "config.json")) as f:
+            config = json.load(f)
+        assert (config["seed"], config["num_seeds"]) == (seed, 1)
     with open(os.path.join(run_dir, "learning_curve.csv")) as f:
         rows = list(csv.DictReader(f))
     assert list(rows[0]) == ["env_steps", "episodes", "eval_return_mean", "eval_return_std", "wall_time"]
@@ -241,7 +259,7 @@ def test_smoke_run_writes_learning_curve(full_run):
         meta = json.load(f)
     assert len(meta["indices"]) == 2 and all(0 <= e < 1000 for e in meta["episodes"])
 
-    (state, host), skills = _final_state(run_dir, args)
+    (state, host), skills = _final_state(run_dir)
     assert host["iteration"] == 4 and host["env_steps"] == 32
     # frozen components bit-identical to the bank's snapshots after all updates
     for x, y in zip(jax.tree.leaves(skills.params), jax.tree.leaves(state.frozen)):
@@ -256,17 +274,35 @@ def test_smoke_run_writes_learning_curve(full_run):
     logp = np.asarray(state.replay.data["logp"])[:8]
     assert np.all(np.isfinite(logp)) and np.all(logp < 20)
 
+    # seed 2 ran with its own draw of skills, its own replay, and wrote its own learning curve
+    (state2, host2), skills2 = _final_state(seed2_dir)
+    assert skills2.indices != skills.indices
+    for x, y in zip(jax.tree.leaves(skills2.params), jax.tree.leaves(state2.frozen)):
+        np.testing.assert_array_equal(x, np.asarray(y))
+    assert not np.array_equal(np.asarray(state.replay.data["action"]), np.asarray(state2.replay.data["action"]))
+    assert [r["env_steps"] for r in host2["rows"]] == [8, 16, 32] and host2["episodes"] == 4
+    assert os.path.exists(os.path.join(seed2_dir, "learning_curve.csv"))
 
-def test_resume_equals_uninterrupted(full_run, tmp_path, bank):
-    args, full_dir = full_run
+
+def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full_run, tmp_path, bank):
+    """Seed 1 alone, stopped halfway and resumed, ends exactly where seed 1 alone uninterrupted
+    ends, and (to float rounding: a batched matmul sums in another order) where seed 1 of the
+    two-seed process ended: same skills, keys, envs and updates."""
+    args, pair_dir = full_run
+    alone = rh.train(_tiny(tmp_path, bank, exp_name="alone"), progress=False)
     first = rh.train(_tiny(tmp_path, bank, exp_name="part", total_env_steps=16), progress=False)
     resumed = rh.train(rh.Args(resume=first, total_env_steps=32), progress=False)
     assert resumed == first
-    (a, host_a), _ = _final_state(full_dir, args)
-    (b, host_b), _ = _final_state(resumed, args)
-    assert host_b["iteration"] == 4 and host_b["episodes"] == host_a["episodes"]
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    (a, host_a), _ = _final_state(alone)
+    (b, host_b), _ = _final_state(resumed)
+    (c, host_c), _ = _final_state(pair_dir)
+    assert host_b["iteration"] == 4 and host_b["episodes"] == host_a["episodes"] == host_c["episodes"]
+    for x, y, z in zip(jax.tree.leaves(a), jax.tree.leaves(b), jax.tree.leaves(c)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        if np.issubdtype(np.asarray(x).dtype, np.floating):
+            np.testing.assert_allclose(np.asarray(z), np.asarray(x), rtol=1e-4, atol=1e-6)
+        else:  # counts, sampled components, step counters, keys
+            np.testing.assert_array_equal(np.asarray(z), np.asarray(x))
     strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]  # noqa: E731
-    assert strip(host_a["rows"])[:2] == strip(host_b["rows"])[:2]
-    assert strip(host_a["rows"])[-1] == strip(host_b["rows"])[-1]
+    assert strip(host_a["rows"]) == strip(host_b["rows"])
+    assert [r["episodes"] for r in host_c["rows"]] == [r["episodes"] for r in host_a["rows"]]
