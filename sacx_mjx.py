@@ -3,6 +3,7 @@
     python sacx_mjx.py --env jaco --task lift_red --aux reach_red move_red       # SAC-U
     python sacx_mjx.py --env jaco --schedule sacq                                # SAC-Q
     python sacx_mjx.py --resume runs/jaco__sacx_mjx__1__1700000000              # continue exactly
+    python sacx_mjx.py --num-seeds 5                                             # seeds 1-5 in one process
 
 Intentions are the main task (index 0) followed by the auxiliaries. Every actor follows the policy
 of the intention its scheduler picked; the scheduler picks anew at every `schedule_period`-th step
@@ -77,6 +78,12 @@ class Args:
     """Name of the experiment, part of the run directory."""
     seed: int = 1
     """Seed of every random draw (networks, envs, scheduler, sampling)."""
+    num_seeds: int = 1
+    """Train seeds seed, seed+1, ..., seed+num_seeds-1 side by side in this one process (paper
+    Fig 5: 5 seeds). Each seed has its own networks, scheduler, replay and envs and its own run
+    directory, written as a single-seed run would be (its checkpoint resumes as one); the learners
+    are batched with jax.vmap and all seeds' envs step as one batch. Evaluation rollouts of all
+    seeds start from the first seed's evaluation key (common random starts)."""
     run_root: str = "runs"
     """Parent of the run directories runs/{env}__{exp_name}__{seed}__{int(time)}."""
     track: bool = False
@@ -528,40 +535,53 @@ def build(graph_args: Args):
     policy, _ = make_networks(args, spec)
     update = make_learner_update(args, spec, normalise)
     n_i, k = spec.num_intentions, learner_steps_per_iteration(args)
+    S, N = args.num_seeds, args.num_envs
 
-    def init_state(key):
+    def per_seed(x):  # [S * N, ...] -> [S, N, ...]
+        return x.reshape((S, N) + x.shape[1:])
+
+    def init_seed(key):
         k_l, k_e, k_s = jax.random.split(key, 3)
-        env_state = train_env.reset(jax.random.split(k_e, args.num_envs))
+        env_state = train_env.reset(jax.random.split(k_e, N))
         return {
             "learner": init_learner(k_l, args, spec),
             "replay": init_replay(args, spec),
             "env": env_state,
-            "sched": init_scheduler(args, spec, args.num_envs),
-            "ep_return": jnp.zeros((args.num_envs, n_i)),
+            "sched": init_scheduler(args, spec, N),
+            "ep_return": jnp.zeros((N, n_i)),
             "key": k_s,
         }
 
-    def collect(policy_params, carry, key):
-        env_state, sched, ep_return = carry
+    def init_state(keys):
+        """keys [S, 2], one per seed. Leaves lead with [S], except the envs' with [S * N]: all seeds'
+        envs are one batch, so the auto-reset's skip stays a lax.cond (a vmap would make it a select)."""
+        state = jax.vmap(init_seed)(keys)
+        return {**state, "env": jax.tree.map(lambda x: x.reshape((S * N,) + x.shape[2:]), state["env"])}
+
+    def act(policy_params, sched, obs, key):  # one seed: the scheduler's choice, then its Gaussian
         k_s, k_a = jax.random.split(key)
         sched, slot = schedule_choose(sched, k_s, args, n_i)
-        obs = env_state.obs
         mean, std = policy.apply(policy_params, normalise(obs))  # (N, I, A)
         sel = sched["intention"][:, None, None]
         mean = jnp.take_along_axis(mean, sel, axis=1)[:, 0]
         std = jnp.take_along_axis(std, sel, axis=1)[:, 0]
         action = mean + std * jax.random.normal(k_a, mean.shape)
-        logp = gaussian_log_prob(action, mean, std)
-        nstate = train_env.step(env_state, action)
-        reward = jnp.stack([nstate.metrics[t] for t in spec.intentions], axis=-1)
-        done = nstate.done
-        terminal = done * (1.0 - nstate.info["truncation"])
+        return sched, slot, action, gaussian_log_prob(action, mean, std)
+
+    def collect(policy_params, carry, key):  # key [S, 2]
+        env_state, sched, ep_return = carry
+        obs = per_seed(env_state.obs)
+        sched, slot, action, logp = jax.vmap(act)(policy_params, sched, obs, key)
+        nstate = train_env.step(env_state, action.reshape((S * N, -1)))
+        reward = per_seed(jnp.stack([nstate.metrics[t] for t in spec.intentions], axis=-1))  # (S, N, I)
+        done = per_seed(nstate.done)
+        terminal = done * (1.0 - per_seed(nstate.info["truncation"]))
         ep_return = ep_return + reward
-        finished = {"returns": jnp.sum(ep_return * done[:, None], axis=0), "episodes": jnp.sum(done)}
-        ep_return = jnp.where(done[:, None] > 0, 0.0, ep_return)
+        finished = {"returns": jnp.sum(ep_return * done[..., None], axis=1), "episodes": jnp.sum(done, axis=1)}
+        ep_return = jnp.where(done[..., None] > 0, 0.0, ep_return)
         step = {
             "obs": obs,
-            "next_obs": nstate.info["obs_before_reset"],
+            "next_obs": per_seed(nstate.info["obs_before_reset"]),
             "action": action,
             "reward": reward,
             "terminal": terminal,
@@ -569,7 +589,7 @@ def build(graph_args: Args):
             "logp_mu": logp,
             "intention": sched["intention"],
         }
-        sched = schedule_observe(sched, slot, reward[:, 0], done, args)
+        sched = jax.vmap(lambda sc, sl, r, d: schedule_observe(sc, sl, r, d, args))(sched, slot, reward[..., 0], done)
         return (nstate, sched, ep_return), (step, finished)
 
     def learn(learner, replay, key):
@@ -581,30 +601,31 @@ def build(graph_args: Args):
         return learner, jax.tree.map(jnp.mean, metrics)
 
     def iteration(state, do_learn):
-        key, k_c, k_l = jax.random.split(state["key"], 3)
+        """Collection in all seeds' envs, then each seed's learner (vmapped); metrics lead with [S]."""
+        key, k_c, k_l = jnp.moveaxis(jax.vmap(lambda kk: jax.random.split(kk, 3))(state["key"]), 1, 0)
+        step_keys = jnp.swapaxes(jax.vmap(lambda kk: jax.random.split(kk, args.traj_len))(k_c), 0, 1)  # (T, S, 2)
         carry = (state["env"], state["sched"], state["ep_return"])
         policy_params = state["learner"]["policy"]
-        carry, (steps, finished) = jax.lax.scan(
-            lambda c, kk: collect(policy_params, c, kk), carry, jax.random.split(k_c, args.traj_len)
-        )
-        segments = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), steps)  # (N, T, ...)
-        replay = replay_insert(state["replay"], segments)
-        learn_shape = jax.eval_shape(learn, state["learner"], replay, k_l)[1]
+        carry, (steps, finished) = jax.lax.scan(lambda c, kk: collect(policy_params, c, kk), carry, step_keys)
+        segments = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 2), steps)  # (T, S, N, ...) -> (S, N, T, ...)
+        replay = jax.vmap(replay_insert)(state["replay"], segments)
+        learn_seeds = jax.vmap(learn)
+        learn_shape = jax.eval_shape(learn_seeds, state["learner"], replay, k_l)[1]
         learner, lmetrics = jax.lax.cond(
             do_learn,
-            lambda: learn(state["learner"], replay, k_l),
+            lambda: learn_seeds(state["learner"], replay, k_l),
             lambda: (state["learner"], jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), learn_shape)),
         )
-        episodes = jnp.sum(finished["episodes"])
-        returns = jnp.sum(finished["returns"], axis=0)
+        episodes = jnp.sum(finished["episodes"], axis=0)  # (S,)
+        returns = jnp.sum(finished["returns"], axis=0)  # (S, I)
         metrics = dict(lmetrics)
         metrics["episodes"] = episodes
         for i, name in enumerate(spec.intentions):
-            metrics[f"train_return/{name}"] = returns[i] / jnp.maximum(episodes, 1.0)
-            metrics[f"schedule_fraction/{name}"] = jnp.mean(segments["intention"] == i)
-        for h in range(carry[1]["q_table"].shape[0]):
+            metrics[f"train_return/{name}"] = returns[:, i] / jnp.maximum(episodes, 1.0)
+            metrics[f"schedule_fraction/{name}"] = jnp.mean(segments["intention"] == i, axis=(1, 2))
+        for h in range(carry[1]["q_table"].shape[1]):
             for i, name in enumerate(spec.intentions):
-                metrics[f"sacq_table/slot{h}_{name}"] = carry[1]["q_table"][h, i]
+                metrics[f"sacq_table/slot{h}_{name}"] = carry[1]["q_table"][:, h, i]
         new_state = {"learner": learner, "replay": replay, "env": carry[0], "sched": carry[1], "ep_return": carry[2], "key": key}
         return new_state, metrics
 
@@ -686,8 +707,14 @@ def load_checkpoint(run_dir, template):
 # ================================================================================================
 # Training loop
 # ================================================================================================
+def seed_state(state, i: int, num_envs: int):
+    """Seed i of a several-seed state, shaped as a one-seed state (what its checkpoint holds)."""
+    rest = jax.tree.map(lambda x: x[i:i + 1], {k: v for k, v in state.items() if k != "env"})
+    return {**rest, "env": jax.tree.map(lambda x: x[i * num_envs:(i + 1) * num_envs], state["env"])}
+
+
 def train(args: Args) -> str:
-    """Runs (or resumes) an experiment; returns its run directory."""
+    """Runs (or resumes) an experiment; returns its (first seed's) run directory."""
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
@@ -695,62 +722,86 @@ def train(args: Args) -> str:
         meta = load_meta(args.resume)
         saved = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["args"].items()})
         args = dataclasses.replace(saved, total_env_steps=args.total_env_steps, track=args.track, resume=args.resume)
-        run_dir = args.resume
+        run_dirs = [args.resume]
     else:
-        run_dir = os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        stamp = int(time.time())
+        run_dirs = [os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{args.seed + i}__{stamp}")
+                    for i in range(args.num_seeds)]
         meta = None
     if args.traj_len < 1 or args.schedule_period < 1 or args.num_envs > args.replay_size:
         raise ValueError("need traj_len >= 1, schedule_period >= 1 and num_envs <= replay_size")
     if args.checkpoint_every < 0:
         raise ValueError(f"--checkpoint-every must be >= 0 (0: only at the end), got {args.checkpoint_every}")
+    if args.num_seeds < 1:
+        raise ValueError(f"--num-seeds must be positive, got {args.num_seeds}")
+    if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
+        raise ValueError("--track logs one W&B run per process: use --num-seeds 1 with --track "
+                         "(TensorBoard gets every seed's logs either way)")
     if not args.resume:  # only once the flags are known to be good
-        os.makedirs(run_dir, exist_ok=False)
+        for run_dir in run_dirs:
+            if os.path.exists(run_dir):
+                raise ValueError(f"run directory {run_dir} exists; wait a second or change --exp-name")
+        for run_dir in run_dirs:
+            os.makedirs(run_dir)
+    # Each seed as a run of its own: the config its directory records (and a resume of it reads).
+    seed_args = [dataclasses.replace(args, seed=args.seed + i, num_seeds=1) for i in range(args.num_seeds)]
 
     fns = build(graph_key(args))
     spec, k = fns["spec"], fns["learner_steps"]
-    steps_per_iter = args.num_envs * args.traj_len
+    steps_per_iter = args.num_envs * args.traj_len  # per seed
     total_iters = math.ceil(args.total_env_steps / steps_per_iter)
+    keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
     if meta is not None:  # the template is shapes only: no second replay on the device
-        state, meta = load_checkpoint(run_dir, jax.eval_shape(fns["init_state"], jax.random.PRNGKey(args.seed)))
-        it, env_steps, episodes = meta["iteration"], meta["env_steps"], meta["episodes"]
-        wall_offset, rows, eval_key = meta["wall_time"], meta["eval_rows"], jnp.asarray(meta["eval_key"], jnp.uint32)
+        state, meta = load_checkpoint(run_dirs[0], jax.eval_shape(fns["init_state"], keys))
+        it, env_steps, episodes = meta["iteration"], meta["env_steps"], [meta["episodes"]]
+        wall_offset, rows, eval_key = meta["wall_time"], [meta["eval_rows"]], jnp.asarray(meta["eval_key"], jnp.uint32)
         last_eval = meta["last_eval"]
     else:
-        state = fns["init_state"](jax.random.PRNGKey(args.seed))
-        it, env_steps, episodes, wall_offset, rows, last_eval = 0, 0, 0, 0.0, [], -1
+        state = fns["init_state"](keys)
+        it, env_steps, wall_offset, last_eval = 0, 0, 0.0, -1
+        episodes, rows = [0] * args.num_seeds, [[] for _ in seed_args]
         eval_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 12345)
-        with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump(dataclasses.asdict(args), f, indent=1)
+        for run_dir, a in zip(run_dirs, seed_args):
+            with open(os.path.join(run_dir, "config.json"), "w") as f:
+                json.dump(dataclasses.asdict(a), f, indent=1)
 
     if args.track:  # before the SummaryWriter, so that W&B patches it (CleanRL's order)
         import wandb
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, name=os.path.basename(run_dir), config=dataclasses.asdict(args), sync_tensorboard=True)
-    writer = SummaryWriter(run_dir)
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, name=os.path.basename(run_dirs[0]), config=dataclasses.asdict(args), sync_tensorboard=True)
+    writers = [SummaryWriter(d) for d in run_dirs]
     if not args.resume:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k_}|{v}|" for k_, v in dataclasses.asdict(args).items()))
+        together = f" (trained in one process with seeds {[a.seed for a in seed_args]})" if args.num_seeds > 1 else ""
+        for w, a in zip(writers, seed_args):
+            w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
+                f"|{k_}|{v}|" for k_, v in dataclasses.asdict(a).items()) + together)
 
     def checkpoint():
-        save_checkpoint(
-            run_dir,
-            state,
-            {
-                "args": dataclasses.asdict(args),
-                "iteration": it,
-                "env_steps": env_steps,
-                "episodes": episodes,
-                "wall_time": wall_offset + time.time() - start,
-                "eval_rows": rows,
-                "eval_key": np.asarray(eval_key).tolist(),
-                "last_eval": last_eval,
-                "intentions": list(spec.intentions),
-            },
-        )
+        for i, (run_dir, a) in enumerate(zip(run_dirs, seed_args)):
+            save_checkpoint(
+                run_dir,
+                seed_state(state, i, args.num_envs),
+                {
+                    "args": dataclasses.asdict(a),
+                    "iteration": it,
+                    "env_steps": env_steps,
+                    "episodes": episodes[i],
+                    "wall_time": wall_offset + time.time() - start,
+                    "eval_rows": rows[i],
+                    "eval_key": np.asarray(eval_key).tolist(),
+                    "last_eval": last_eval,
+                    "intentions": list(spec.intentions),
+                },
+            )
 
-    print(f"run {run_dir}: intentions {spec.intentions}, {args.num_envs} envs x T={args.traj_len}, "
-          f"K={k} learner steps/iteration, {total_iters} iterations", file=sys.stderr)
+    for run_dir in run_dirs:
+        print(f"run {run_dir}: intentions {spec.intentions}", file=sys.stderr)
+    print(f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, K={k} learner steps per seed and "
+          f"iteration, {total_iters} iterations", file=sys.stderr)
     start = time.time()
-    bar = tqdm(total=total_iters * steps_per_iter, initial=it * steps_per_iter, unit="step", dynamic_ncols=True)
+    bar = tqdm(total=total_iters * steps_per_iter * args.num_seeds, initial=it * steps_per_iter * args.num_seeds,
+               unit="step", dynamic_ncols=True)
+    learner_names = ("q/", "retrace", "rho/", "critic", "policy", "mpo/", "losses/")
     while it < total_iters:
         t0 = time.time()
         replay_after = min((it + 1) * args.num_envs, args.replay_size)
@@ -760,44 +811,47 @@ def train(args: Args) -> str:
         dt = time.time() - t0
         it += 1
         env_steps += steps_per_iter
-        episodes += int(metrics["episodes"])
-        sps, ups = steps_per_iter / dt, (k / dt if do_learn else 0.0)
-        learner_names = ("q/", "retrace", "rho/", "critic", "policy", "mpo/", "losses/")
-        for name, value in metrics.items():
-            if (not do_learn and name.startswith(learner_names)) or (name.startswith("train_return") and not metrics["episodes"]):
-                continue  # nothing learned / no episode finished in this iteration
-            writer.add_scalar(f"train/{name}" if "/" not in name else name, float(value), env_steps)
-        writer.add_scalar("perf/env_steps_per_s", sps, env_steps)
-        writer.add_scalar("perf/updates_per_s", ups, env_steps)
-        bar.update(steps_per_iter)
-        bar.set_postfix(sps=f"{sps:.0f}", ups=f"{ups:.1f}", ep=episodes)
+        # throughput of the whole process (all seeds), the number a user compares
+        sps, ups = steps_per_iter * args.num_seeds / dt, (k * args.num_seeds / dt if do_learn else 0.0)
+        for i, w in enumerate(writers):
+            episodes[i] += int(metrics["episodes"][i])
+            for name, value in metrics.items():
+                if (not do_learn and name.startswith(learner_names)) or (name.startswith("train_return") and not metrics["episodes"][i]):
+                    continue  # nothing learned / no episode finished in this iteration
+                w.add_scalar(f"train/{name}" if "/" not in name else name, float(value[i]), env_steps)
+            w.add_scalar("perf/env_steps_per_s", sps, env_steps)
+            w.add_scalar("perf/updates_per_s", ups, env_steps)
+        bar.update(steps_per_iter * args.num_seeds)
+        bar.set_postfix(sps=f"{sps:.0f}", ups=f"{ups:.1f}", ep=episodes[0])
 
         if last_eval < 0 or env_steps - last_eval >= args.eval_every or it == total_iters:
             eval_key, k_e = jax.random.split(eval_key)
-            params = jax.tree.map(lambda x: x[None], state["learner"]["policy"])
-            res = common.evaluate_policies(fns["env"], fns["eval_policy"], params, k_e, args.eval_episodes)
-            row = {
-                "env_steps": env_steps,
-                "episodes": episodes,
-                "eval_return_mean": float(res[f"{args.task}_mean"][0]),
-                "eval_return_std": float(res[f"{args.task}_std"][0]),
-                "wall_time": round(wall_offset + time.time() - start, 3),
-            }
-            for task in spec.intentions:
-                writer.add_scalar(f"eval/{task}_return_mean", float(res[f"{task}_mean"][0]), env_steps)
-            rows.append(row)
+            res = common.evaluate_policies(fns["env"], fns["eval_policy"], state["learner"]["policy"], k_e,
+                                           args.eval_episodes)
+            for i, (run_dir, w) in enumerate(zip(run_dirs, writers)):
+                row = {
+                    "env_steps": env_steps,
+                    "episodes": episodes[i],
+                    "eval_return_mean": float(res[f"{args.task}_mean"][i]),
+                    "eval_return_std": float(res[f"{args.task}_std"][i]),
+                    "wall_time": round(wall_offset + time.time() - start, 3),
+                }
+                for task in spec.intentions:
+                    w.add_scalar(f"eval/{task}_return_mean", float(res[f"{task}_mean"][i]), env_steps)
+                rows[i].append(row)
+                common.write_learning_curve_csv(os.path.join(run_dir, common.LEARNING_CURVE_CSV), rows[i])
+                w.add_scalar(f"eval/{args.task}_return_std", row["eval_return_std"], env_steps)
             last_eval = env_steps
-            common.write_learning_curve_csv(os.path.join(run_dir, common.LEARNING_CURVE_CSV), rows)
-            writer.add_scalar(f"eval/{args.task}_return_std", row["eval_return_std"], env_steps)
         if (args.checkpoint_every and it % args.checkpoint_every == 0) or it == total_iters:
             checkpoint()
     bar.close()
-    writer.close()
+    for w in writers:
+        w.close()
     if args.track:
         import wandb
 
         wandb.finish()
-    return run_dir
+    return run_dirs[0]
 
 
 def main(argv=None) -> None:

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import sacx_mjx as sx
+from same_seed import assert_same_seed
 
 
 # -- Retrace ---------------------------------------------------------------------------------------
@@ -168,15 +169,19 @@ def _tiny(tmp_path, **kw):
     return sx.Args(**base)
 
 
-def _state(run_dir, args):
+def _state(run_dir):
+    """The checkpoint of one seed's run directory, without the leading seed axis (of size 1)."""
+    args = dataclasses.replace(sx.Args(**{k: tuple(v) if isinstance(v, list) else v
+                                          for k, v in sx.load_meta(run_dir)["args"].items()}))
     fns = sx.build(sx.graph_key(args))
-    template = fns["init_state"](jax.random.PRNGKey(0))
-    return sx.load_checkpoint(run_dir, template)
+    state, meta = sx.load_checkpoint(run_dir, fns["init_state"](jax.random.PRNGKey(0)[None]))
+    return {**jax.tree.map(lambda x: x[0], {k: v for k, v in state.items() if k != "env"}), "env": state["env"]}, meta
 
 
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory):
-    args = _tiny(tmp_path_factory.mktemp("full"), exp_name="full")
+    """Seeds 1 and 2 trained side by side in one process (--num-seeds 2)."""
+    args = _tiny(tmp_path_factory.mktemp("full"), exp_name="full", num_seeds=2)
     return args, sx.train(args)
 
 
@@ -191,8 +196,8 @@ def test_smoke_run_writes_learning_curve_csv(full_run):
     assert all(math.isfinite(float(r["eval_return_mean"])) for r in rows)
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
 
-    state, meta = _state(run_dir, args)
-    assert meta["iteration"] == 4 and meta["env_steps"] == 40
+    state, meta = _state(run_dir)
+    assert meta["iteration"] == 4 and meta["env_steps"] == 40 and meta["args"]["num_seeds"] == 1
     data = state["replay"]["data"]
     assert int(state["replay"]["size"]) == 8
     intention = np.asarray(data["intention"])
@@ -205,22 +210,32 @@ def test_smoke_run_writes_learning_curve_csv(full_run):
     assert np.all(np.asarray(data["terminal"]) == 0)
     assert int(state["learner"]["steps"]) == 2 * 3  # learning from the second iteration on (4 trajectories)
 
+    # seed 2: its own directory, replay and learning curve
+    state2, meta2 = _state(run_dir.replace("__full__1__", "__full__2__"))
+    assert meta2["args"]["seed"] == 2 and meta2["episodes"] == 4 and [r["env_steps"] for r in meta2["eval_rows"]] == [10, 30, 40]
+    assert not np.array_equal(np.asarray(data["action"]), np.asarray(state2["replay"]["data"]["action"]))
 
-def test_resume_equals_uninterrupted(full_run, tmp_path):
-    args, full_dir = full_run
+
+def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full_run, tmp_path):
+    """Seed 1 alone, stopped halfway and resumed, ends exactly where seed 1 alone uninterrupted
+    ends; seed 1 of the two-seed process collected the same data and counts (see assert_same_seed)."""
+    args, pair_dir = full_run
+    alone = sx.train(_tiny(tmp_path, exp_name="alone"))
     # checkpoint_every=0: this first part checkpoints only at its end, which resume starts from
     first = sx.train(_tiny(tmp_path, exp_name="part", total_env_steps=20, checkpoint_every=0))
     resumed = sx.train(dataclasses.replace(sx.Args(), resume=first, total_env_steps=40))
     assert resumed == first
-    a, meta_a = _state(full_dir, args)
-    b, meta_b = _state(resumed, args)
-    assert meta_b["iteration"] == 4 and meta_b["episodes"] == meta_a["episodes"]
+    a, meta_a = _state(alone)
+    b, meta_b = _state(resumed)
+    c, meta_c = _state(pair_dir)
+    assert meta_b["iteration"] == 4 and meta_b["episodes"] == meta_a["episodes"] == meta_c["episodes"]
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert_same_seed(a, c, skip_floats_under=("['learner']",))
     with open(os.path.join(resumed, "learning_curve.csv")) as f:
         assert [int(r["env_steps"]) for r in csv.DictReader(f)] == [10, 20, 40]
     # three runs of one config, a resume among them: the iteration compiled once
-    assert sx.build(sx.graph_key(args))["iteration"]._cache_size() == 1
+    assert sx.build(sx.graph_key(dataclasses.replace(args, num_seeds=1)))["iteration"]._cache_size() == 1
     # a damaged checkpoint is refused with one line that says so
     path = os.path.join(resumed, sx.CHECKPOINT)
     with open(path, "r+b") as f:
@@ -232,4 +247,12 @@ def test_resume_equals_uninterrupted(full_run, tmp_path):
 def test_negative_checkpoint_period_is_refused_before_a_run_dir_is_made(tmp_path):
     with pytest.raises(SystemExit, match=r"--checkpoint-every must be >= 0 \(0: only at the end\), got -1"):
         sx.main(["--checkpoint-every", "-1", "--run-root", str(tmp_path)])
+    assert os.listdir(tmp_path) == []
+
+
+def test_bad_seed_counts_refused_before_a_run_dir_is_made(tmp_path):
+    for argv, match in [(["--num-seeds", "0"], "--num-seeds must be positive"),
+                        (["--num-seeds", "2", "--track"], "use --num-seeds 1 with --track")]:
+        with pytest.raises(SystemExit, match=match):
+            sx.main(["--run-root", str(tmp_path), *argv])
     assert os.listdir(tmp_path) == []
