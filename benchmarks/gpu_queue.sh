@@ -1,0 +1,172 @@
+#!/usr/bin/env bash
+# The GPU measurements and runs that BENCHMARKS.md and RESULTS.md list as queued, as named steps,
+# so that one GPU session can start them all with one command and poll. Not part of the tests.
+#
+#   bash benchmarks/gpu_queue.sh prepare                 # here: copies of the "before" revisions
+#   bash benchmarks/gpu_queue.sh run STEP...             # on the GPU machine, in the foreground
+#   setsid nohup bash benchmarks/gpu_queue.sh run all > /tmp/queue.out 2>&1 < /dev/null &
+#   bash benchmarks/gpu_queue.sh pack 500                # wait <= 500 s for the queue, then pack
+#
+# Steps (in `all`'s order; each writes STEP.log, and STEP.json where it measures, under $RESULTS):
+#   learner      SelMo learner alone, OP3 and JACO, with a profile: the parallel-scan Retrace (3d22db2)
+#   learner_seq  the same on the sequential-scan revision (before_96993cf), for the before/after
+#   learner_bf16 the learner at bfloat16 matmul precision
+#   envs         env steps/s, OP3 and JACO at 1024 and 4096 envs (with the auto-reset skip)
+#   envs_noskip  the same on the revision before the skip (before_f2c0856)
+#   fixed_seed   16-iteration OP3 runs: seed 1, seed 2 (the noise), bf16 and --interleave-learner-steps
+#                at seed 1; their loss curves as JSON lines (benchmarks/tb_scalars.py)
+#   jaco_selmo   JACO SelMo for $JACO_EPISODES episodes (default 35K: past the paper's lifting
+#                window and RHPO's late phase), evaluated, with its timeline
+#   fig5         RHPO early/mid/late/none on lift_red with skills from jaco_selmo's bank, and SAC-X:
+#                one process each, its $FIG5_NUM_SEEDS seeds batched (--num-seeds), $FIG5_ENV_STEPS env
+#                steps per seed, $FIG5_CONCURRENT processes at once
+#   pack         small outputs (logs, JSON, CSVs, PNGs, TensorBoard events; no checkpoints or bank
+#                chunks) and a bank subset (first, middle, last of each phase, and the last) into
+#                $PACK_DIR
+# `run all` is every step in this order: longer than one 30-minute session, so name the steps.
+#
+# Environment: RESULTS (default /tmp/gpu_queue), PACK_DIR (default $OUT, else $RESULTS/pack),
+# SELMO_ARGS / RHPO_ARGS / SACX_ARGS: extra flags for every selmo_mjx.py / rhpo_mjx.py / sacx_mjx.py
+# run (e.g. tiny sizes for a dry run on a CPU).
+set -uo pipefail
+cd "$(dirname "$0")/.."
+
+RESULTS=${RESULTS:-/tmp/gpu_queue}
+JACO_EPISODES=${JACO_EPISODES:-35000}
+FIG5_NUM_SEEDS=${FIG5_NUM_SEEDS:-5}
+FIG5_ENV_STEPS=${FIG5_ENV_STEPS:-20000000}
+FIG5_CONCURRENT=${FIG5_CONCURRENT:-1}
+SELMO_ARGS=${SELMO_ARGS:-}
+RHPO_ARGS=${RHPO_ARGS:-}
+SACX_ARGS=${SACX_ARGS:-}
+BEFORE_SEQ=.gpu/before_96993cf   # Retrace as a 50-step lax.scan
+BEFORE_NOSKIP=.gpu/before_f2c0856  # every step computes the batched reset
+
+log() { echo "[$(date +%T)] $*" | tee -a "$RESULTS/queue.log"; }
+
+# One step: its own log, its exit status in the queue log; a failed step does not stop the queue.
+step() {
+  local name=$1; shift
+  log "start $name"
+  local t0=$SECONDS
+  ( "$@" ) > "$RESULTS/$name.log" 2>&1
+  log "end $name rc=$? $((SECONDS - t0)) s"
+}
+
+bench() {  # bench DIR NAME ARGS...: benchmarks/benchmark.py of the code in DIR
+  local dir=$1 name=$2; shift 2
+  (cd "$dir" && python3 benchmarks/benchmark.py --out-json "$RESULTS/$name.json" --out-md "$RESULTS/$name.md" "$@")
+}
+
+envs_at() {  # envs_at DIR NAME: env steps/s of OP3 and JACO at 1024 and 4096 envs
+  (cd "$1" && python3 benchmarks/bench_envs.py --envs op3 jaco --sizes 1024 4096 --out-json "$RESULTS/$2.json")
+}
+
+fixed_seed() {
+  local runs=$RESULTS/fixed_seed
+  # selmo_mjx.py has no precision flag: JAX reads its default matmul precision from the environment.
+  for spec in "seed1|default|--seed 1" "seed2|default|--seed 2" "bf16|bfloat16|--seed 1" \
+              "interleave|default|--seed 1 --interleave-learner-steps"; do
+    local name=${spec%%|*} rest=${spec#*|}
+    JAX_DEFAULT_MATMUL_PRECISION=${rest%%|*} python3 selmo_mjx.py --env op3 --max-iterations 16 --checkpoint-every 0 \
+      --no-evaluate-at-end --run-root "$runs/$name" ${rest#*|} $SELMO_ARGS || return
+    python3 benchmarks/tb_scalars.py "$runs/$name"/* losses/ perf/ > "$RESULTS/fixed_seed_$name.jsonl" || return
+  done
+}
+
+jaco_run() { ls -d "$RESULTS"/runs/jaco__selmo__* 2>/dev/null | head -1; }
+
+jaco_selmo() {
+  python3 selmo_mjx.py --env jaco --total-episodes "$JACO_EPISODES" --checkpoint-every 0 \
+    --run-root "$RESULTS/runs" $SELMO_ARGS || return
+  python3 benchmarks/tb_scalars.py "$(jaco_run)" > "$RESULTS/jaco_selmo_scalars.jsonl"
+}
+
+fig5() {
+  local bank; bank=$(jaco_run)
+  [ -n "$bank" ] || { echo "fig5: no JACO SelMo run under $RESULTS/runs; run the jaco_selmo step first"; return 1; }
+  local mem; mem=$(python3 -c "print(round(0.9 / $FIG5_CONCURRENT, 3))")
+  local jobs=()  # "log name|script and flags"
+  for phase in mid late early none; do  # the paper's claim first
+    jobs+=("rhpo_$phase|rhpo_mjx.py --phase $phase --bank $bank --seed 1 --num-seeds $FIG5_NUM_SEEDS $RHPO_ARGS")
+  done
+  jobs+=("sacx|sacx_mjx.py --seed 1 --num-seeds $FIG5_NUM_SEEDS $SACX_ARGS")
+  for job in "${jobs[@]}"; do
+    while [ "$(jobs -rp | wc -l)" -ge "$FIG5_CONCURRENT" ]; do wait -n; done
+    echo "[$(date +%T)] ${job#*|}"
+    XLA_PYTHON_CLIENT_MEM_FRACTION=$mem python3 ${job#*|} --total-env-steps "$FIG5_ENV_STEPS" --checkpoint-every 0 \
+      --run-root "$RESULTS/runs/fig5" > "$RESULTS/fig5_${job%%|*}.log" 2>&1 &
+  done
+  wait
+  local groups=()
+  for phase in early mid late none; do
+    groups+=("$phase=$(ls -d "$RESULTS"/runs/fig5/jaco__rhpo_"$phase"__* | paste -sd,)")
+  done
+  groups+=("sacx=$(ls -d "$RESULTS"/runs/fig5/jaco__sacx__* | paste -sd,)")
+  python3 common.py plot-curves --out "$RESULTS/fig5.png" "${groups[@]}"
+}
+
+pack() {
+  local dst=${PACK_DIR:-${OUT:-$RESULTS/pack}}
+  mkdir -p "$dst"
+  tar -C "$RESULTS" --exclude=checkpoints --exclude='*.msgpack' --exclude=bank_subset -czf "$dst/results.tgz" . || return 1
+  local run; run=$(jaco_run)
+  if [ -n "$run" ]; then
+    rm -rf "$RESULTS/bank_subset"
+    python3 - "$run/bank" "$RESULTS/bank_subset" <<'EOF'
+import sys, numpy as np, selmo_mjx
+bank = selmo_mjx.load_bank(sys.argv[1])
+# First, middle and last snapshot of each of RHPO's phases (episodes [0, 10K), [10K, 20K), [20K, 30K)),
+# and the bank's last.
+picks = {len(bank) - 1}
+for lo in (0, 10_000, 20_000):
+    idx = np.flatnonzero((bank.episodes >= lo) & (bank.episodes < lo + 10_000))
+    if idx.size:
+        picks.update(int(i) for i in idx[[0, len(idx) // 2, -1]])
+selmo_mjx.export_bank(sys.argv[1], sys.argv[2], indices=sorted(picks))
+EOF
+    [ $? -eq 0 ] || return 1
+    tar -C "$RESULTS" -czf "$dst/bank_subset.tgz" bank_subset || return 1
+  fi
+  ls -la "$dst"
+}
+
+case "${1:-}" in
+  prepare)
+    mkdir -p .gpu
+    grep -qx '/.gpu/' .git/info/exclude 2>/dev/null || echo '/.gpu/' >> .git/info/exclude
+    for dir in "$BEFORE_SEQ" "$BEFORE_NOSKIP"; do
+      rm -rf "$dir" && mkdir -p "$dir" && git archive "${dir##*_}" -- . ':(exclude)docs' | tar -x -C "$dir" || exit 1
+    done
+    du -sh .gpu
+    ;;
+  pack)  # pack [WAIT_S]: wait until the queue is DONE or WAIT_S seconds passed, then pack what exists
+    deadline=$((SECONDS + ${2:-0}))
+    until grep -qs DONE "$RESULTS/queue.log" || [ $SECONDS -ge $deadline ]; do sleep 5; done
+    tail -n 30 "$RESULTS/queue.log"
+    pack
+    ;;
+  run)
+    shift
+    [ "${1:-}" = all ] && set -- learner learner_seq learner_bf16 envs envs_noskip fixed_seed jaco_selmo fig5 pack
+    mkdir -p "$RESULTS"
+    nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$RESULTS/card.txt" 2>&1
+    python3 -c "import jax; print(jax.__version__, jax.devices())" >> "$RESULTS/card.txt" 2>&1
+    for name in "$@"; do
+      case $name in
+        learner) step learner bench . learner --parts learner --learner-envs op3 jaco --profile-dir "$RESULTS/profile" ;;
+        learner_seq) step learner_seq bench "$BEFORE_SEQ" learner_seq --parts learner --learner-envs op3 jaco ;;
+        learner_bf16) step learner_bf16 bench . learner_bf16 --parts learner --learner-envs op3 jaco --matmul-precision bfloat16 ;;
+        envs) step envs envs_at . envs ;;
+        envs_noskip) step envs_noskip envs_at "$BEFORE_NOSKIP" envs_noskip ;;
+        fixed_seed | jaco_selmo | fig5 | pack) step "$name" "$name" ;;
+        *) log "unknown step $name"; exit 2 ;;
+      esac
+    done
+    log DONE
+    ;;
+  *)
+    sed -n '2,25p' "$0"
+    exit 2
+    ;;
+esac
