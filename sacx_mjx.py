@@ -713,6 +713,11 @@ def seed_state(state, i: int, num_envs: int):
     return {**rest, "env": jax.tree.map(lambda x: x[i * num_envs:(i + 1) * num_envs], state["env"])}
 
 
+def args_from_config(config: dict) -> Args:
+    """The Args a checkpoint's meta["args"] records (JSON lists back to tuples)."""
+    return Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()})
+
+
 def train(args: Args) -> str:
     """Runs (or resumes) an experiment; returns its (first seed's) run directory."""
     from tensorboardX import SummaryWriter
@@ -720,8 +725,7 @@ def train(args: Args) -> str:
 
     if args.resume:
         meta = load_meta(args.resume)
-        saved = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["args"].items()})
-        args = dataclasses.replace(saved, total_env_steps=args.total_env_steps, track=args.track, resume=args.resume)
+        args = dataclasses.replace(args_from_config(meta["args"]), total_env_steps=args.total_env_steps, track=args.track, resume=args.resume)
         run_dirs = [args.resume]
     else:
         stamp = int(time.time())

@@ -224,8 +224,7 @@ def _tiny(tmp_path, bank, **kw):
 
 def _final_state(run_dir):
     """The latest checkpoint of one seed's run directory, without the leading seed axis (of size 1)."""
-    with open(os.path.join(run_dir, "config.json")) as f:
-        args = rh.Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.load(f).items()})
+    args = rh._resume_args(rh.Args(resume=run_dir))  # the config a resume of it would run
     env = rh.make_env(args)
     skills = rh.load_skills(args, OBS, ACT)
     fns = rh.build(args, rh.make_spec(args, env, skills))

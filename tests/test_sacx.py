@@ -171,8 +171,7 @@ def _tiny(tmp_path, **kw):
 
 def _state(run_dir):
     """The checkpoint of one seed's run directory, without the leading seed axis (of size 1)."""
-    args = dataclasses.replace(sx.Args(**{k: tuple(v) if isinstance(v, list) else v
-                                          for k, v in sx.load_meta(run_dir)["args"].items()}))
+    args = sx.args_from_config(sx.load_meta(run_dir)["args"])
     fns = sx.build(sx.graph_key(args))
     state, meta = sx.load_checkpoint(run_dir, fns["init_state"](jax.random.PRNGKey(0)[None]))
     return {**jax.tree.map(lambda x: x[0], {k: v for k, v in state.items() if k != "env"}), "env": state["env"]}, meta
