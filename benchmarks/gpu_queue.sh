@@ -26,6 +26,7 @@
 # `run all` is every step in this order: longer than one 30-minute session, so name the steps.
 #
 # Environment: RESULTS (default /tmp/gpu_queue), PACK_DIR (default $OUT, else $RESULTS/pack),
+# LEARNER_ENVS (default "op3 jaco": the envs of the three learner steps),
 # SELMO_ARGS / RHPO_ARGS / SACX_ARGS: extra flags for every selmo_mjx.py / rhpo_mjx.py / sacx_mjx.py
 # run (e.g. tiny sizes for a dry run on a CPU).
 set -uo pipefail
@@ -36,6 +37,7 @@ JACO_EPISODES=${JACO_EPISODES:-35000}
 FIG5_NUM_SEEDS=${FIG5_NUM_SEEDS:-5}
 FIG5_ENV_STEPS=${FIG5_ENV_STEPS:-20000000}
 FIG5_CONCURRENT=${FIG5_CONCURRENT:-1}
+LEARNER_ENVS=${LEARNER_ENVS:-op3 jaco}
 SELMO_ARGS=${SELMO_ARGS:-}
 RHPO_ARGS=${RHPO_ARGS:-}
 SACX_ARGS=${SACX_ARGS:-}
@@ -154,9 +156,9 @@ case "${1:-}" in
     python3 -c "import jax; print(jax.__version__, jax.devices())" >> "$RESULTS/card.txt" 2>&1
     for name in "$@"; do
       case $name in
-        learner) step learner bench . learner --parts learner --learner-envs op3 jaco --profile-dir "$RESULTS/profile" ;;
-        learner_seq) step learner_seq bench "$BEFORE_SEQ" learner_seq --parts learner --learner-envs op3 jaco ;;
-        learner_bf16) step learner_bf16 bench . learner_bf16 --parts learner --learner-envs op3 jaco --matmul-precision bfloat16 ;;
+        learner) step learner bench . learner --parts learner --learner-envs $LEARNER_ENVS --profile-dir "$RESULTS/profile" ;;
+        learner_seq) step learner_seq bench "$BEFORE_SEQ" learner_seq --parts learner --learner-envs $LEARNER_ENVS ;;
+        learner_bf16) step learner_bf16 bench . learner_bf16 --parts learner --learner-envs $LEARNER_ENVS --matmul-precision bfloat16 ;;
         envs) step envs envs_at . envs ;;
         envs_noskip) step envs_noskip envs_at "$BEFORE_NOSKIP" envs_noskip ;;
         fixed_seed | jaco_selmo | fig5 | pack) step "$name" "$name" ;;
