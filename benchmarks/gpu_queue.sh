@@ -20,12 +20,15 @@
 #   fig5         RHPO early/mid/late/none on lift_red with skills from jaco_selmo's bank, and SAC-X:
 #                one process each, its $FIG5_NUM_SEEDS seeds batched (--num-seeds), $FIG5_ENV_STEPS env
 #                steps per seed, $FIG5_CONCURRENT processes at once
+#   jaco_fig5    jaco_selmo and fig5 at once (not in `all`): each Fig 5 job starts as soon as the
+#                bank holds its skills, so the two together take little more than the longer one
 #   pack         small outputs (logs, JSON, CSVs, PNGs, TensorBoard events; no checkpoints or bank
 #                chunks) and a bank subset (first, middle, last of each phase, and the last) into
 #                $PACK_DIR
 # `run all` is every step in this order: longer than one 30-minute session, so name the steps.
 #
 # Environment: RESULTS (default /tmp/gpu_queue), PACK_DIR (default $OUT, else $RESULTS/pack),
+# FIG5_PHASE_ENDS (default "10000 20000 30000"; set it with RHPO_ARGS' --early/--mid/--late),
 # LEARNER_ENVS (default "op3 jaco": the envs of the three learner steps),
 # SELMO_ARGS / RHPO_ARGS / SACX_ARGS: extra flags for every selmo_mjx.py / rhpo_mjx.py / sacx_mjx.py
 # run (e.g. tiny sizes for a dry run on a CPU).
@@ -37,6 +40,7 @@ JACO_EPISODES=${JACO_EPISODES:-35000}
 FIG5_NUM_SEEDS=${FIG5_NUM_SEEDS:-5}
 FIG5_ENV_STEPS=${FIG5_ENV_STEPS:-20000000}
 FIG5_CONCURRENT=${FIG5_CONCURRENT:-1}
+FIG5_PHASE_ENDS=${FIG5_PHASE_ENDS:-10000 20000 30000}  # episodes at which early, mid, late end (rhpo's defaults)
 LEARNER_ENVS=${LEARNER_ENVS:-op3 jaco}
 SELMO_ARGS=${SELMO_ARGS:-}
 RHPO_ARGS=${RHPO_ARGS:-}
@@ -84,28 +88,68 @@ jaco_selmo() {
   python3 benchmarks/tb_scalars.py "$(jaco_run)" > "$RESULTS/jaco_selmo_scalars.jsonl"
 }
 
+bank_episodes() {  # the episode count of the JACO run's newest snapshot; 0 while there is none
+  local run; run=$(jaco_run)
+  [ -n "$run" ] && [ -f "$run/bank/manifest.json" ] || { echo 0; return; }
+  # The manifest is replaced atomically after each snapshot's chunk is written, so it can be read
+  # while selmo_mjx.py runs.
+  python3 -c 'import json, sys; c = json.load(open(sys.argv[1]))["chunks"]; print(c[-1]["episodes"][-1] if c else 0)' \
+    "$run/bank/manifest.json" 2>/dev/null || echo 0
+}
+
+wait_for_bank() {  # wait_for_bank EPISODES [PID]: until the bank reaches EPISODES; fail if PID (the run) ends short
+  until [ "$(bank_episodes)" -ge "$1" ]; do
+    if [ -z "${2:-}" ] || ! kill -0 "$2" 2>/dev/null; then
+      [ "$(bank_episodes)" -ge "$1" ]; return
+    fi
+    sleep 10
+  done
+}
+
+# fig5 [SELMO_PID]: each job starts once its skills exist, i.e. once the JACO bank holds a snapshot at
+# its phase's last episode (RHPO refuses a shorter bank). With jaco_selmo running beside it
+# (SELMO_PID, the jaco_fig5 step) SAC-X and RHPO none start at once and early, mid, late as the
+# bank grows; after a finished jaco_selmo they all start at once.
 fig5() {
-  local bank; bank=$(jaco_run)
-  [ -n "$bank" ] || { echo "fig5: no JACO SelMo run under $RESULTS/runs; run the jaco_selmo step first"; return 1; }
-  local mem; mem=$(python3 -c "print(round(0.9 / $FIG5_CONCURRENT, 3))")
-  local jobs=()  # "log name|script and flags"
-  for phase in mid late early none; do  # the paper's claim first
-    jobs+=("rhpo_$phase|rhpo_mjx.py --phase $phase --bank $bank --seed 1 --num-seeds $FIG5_NUM_SEEDS $RHPO_ARGS")
+  local selmo_pid=${1:-}
+  local jobs=()  # "log name|bank episodes needed|script and flags"
+  jobs+=("sacx|0|sacx_mjx.py --seed 1 --num-seeds $FIG5_NUM_SEEDS $SACX_ARGS")
+  local phase need ends=(0 $FIG5_PHASE_ENDS) i=0
+  for phase in none early mid late; do
+    need=$((ends[i] > 0 ? ends[i] - 1 : 0)); i=$((i + 1))  # RHPO wants the last snapshot at >= end - 1
+    jobs+=("rhpo_$phase|$need|rhpo_mjx.py --phase $phase --seed 1 --num-seeds $FIG5_NUM_SEEDS $RHPO_ARGS")
   done
-  jobs+=("sacx|sacx_mjx.py --seed 1 --num-seeds $FIG5_NUM_SEEDS $SACX_ARGS")
+  local job name cmd
   for job in "${jobs[@]}"; do
-    while [ "$(jobs -rp | wc -l)" -ge "$FIG5_CONCURRENT" ]; do wait -n; done
-    echo "[$(date +%T)] ${job#*|}"
-    XLA_PYTHON_CLIENT_MEM_FRACTION=$mem python3 ${job#*|} --total-env-steps "$FIG5_ENV_STEPS" --checkpoint-every 0 \
-      --run-root "$RESULTS/runs/fig5" > "$RESULTS/fig5_${job%%|*}.log" 2>&1 &
+    name=${job%%|*}; need=${job#*|}; need=${need%%|*}; cmd=${job##*|}
+    if [ "$need" -gt 0 ]; then
+      wait_for_bank "$need" "$selmo_pid" || { echo "fig5: the JACO bank ends before episode $need; $name not run"; continue; }
+      cmd="$cmd --bank $(jaco_run)"
+    fi
+    while [ "$(jobs -rp | wc -l)" -ge "$((FIG5_CONCURRENT + ${selmo_pid:+1}))" ]; do wait -n; done
+    echo "[$(date +%T)] $cmd"
+    # Memory on demand: the processes sharing the card have different needs.
+    XLA_PYTHON_CLIENT_PREALLOCATE=false python3 $cmd --total-env-steps "$FIG5_ENV_STEPS" --checkpoint-every 0 \
+      --run-root "$RESULTS/runs/fig5" > "$RESULTS/fig5_$name.log" 2>&1 &
   done
-  wait
-  local groups=()
-  for phase in early mid late none; do
-    groups+=("$phase=$(ls -d "$RESULTS"/runs/fig5/jaco__rhpo_"$phase"__* | paste -sd,)")
+  wait  # the fig5 jobs and, under jaco_fig5, the SelMo run
+  local groups=() runs
+  for name in early mid late none; do
+    runs=$(ls -d "$RESULTS"/runs/fig5/jaco__rhpo_"$name"__* 2>/dev/null | paste -sd,)
+    [ -n "$runs" ] && groups+=("$name=$runs")
   done
-  groups+=("sacx=$(ls -d "$RESULTS"/runs/fig5/jaco__sacx__* | paste -sd,)")
+  runs=$(ls -d "$RESULTS"/runs/fig5/jaco__sacx__* 2>/dev/null | paste -sd,)
+  [ -n "$runs" ] && groups+=("sacx=$runs")
+  [ ${#groups[@]} -gt 0 ] || { echo "fig5: no runs to plot"; return 1; }
   python3 common.py plot-curves --out "$RESULTS/fig5.png" "${groups[@]}"
+}
+
+# jaco_selmo and fig5 side by side on one card: Fig 5's bank-free runs and each RHPO phase start
+# while the SelMo run is still making the later skills.
+jaco_fig5() {
+  XLA_PYTHON_CLIENT_PREALLOCATE=false jaco_selmo > "$RESULTS/jaco_selmo.log" 2>&1 &
+  local pid=$!
+  fig5 "$pid"
 }
 
 pack() {
@@ -161,7 +205,7 @@ case "${1:-}" in
         learner_bf16) step learner_bf16 bench . learner_bf16 --parts learner --learner-envs $LEARNER_ENVS --matmul-precision bfloat16 ;;
         envs) step envs envs_at . envs ;;
         envs_noskip) step envs_noskip envs_at "$BEFORE_NOSKIP" envs_noskip ;;
-        fixed_seed | jaco_selmo | fig5 | pack) step "$name" "$name" ;;
+        fixed_seed | jaco_selmo | fig5 | jaco_fig5 | pack) step "$name" "$name" ;;
         *) log "unknown step $name"; exit 2 ;;
       esac
     done
