@@ -21,7 +21,8 @@
 #                one process each, its $FIG5_NUM_SEEDS seeds batched (--num-seeds), $FIG5_ENV_STEPS env
 #                steps per seed, $FIG5_CONCURRENT processes at once
 #   jaco_fig5    jaco_selmo and fig5 at once (not in `all`): each Fig 5 job starts as soon as the
-#                bank holds its skills, so the two together take little more than the longer one
+#                bank holds its skills, so the pair should take about the JACO run plus RHPO late,
+#                not the sum of all (a prediction; not yet timed on a GPU)
 #   pack         small outputs (logs, JSON, CSVs, PNGs, TensorBoard events; no checkpoints or bank
 #                chunks) and a bank subset (first, middle, last of each phase, and the last) into
 #                $PACK_DIR
