@@ -133,7 +133,12 @@ fig5() {
     XLA_PYTHON_CLIENT_PREALLOCATE=false python3 $cmd --total-env-steps "$FIG5_ENV_STEPS" --checkpoint-every 0 \
       --run-root "$RESULTS/runs/fig5" > "$RESULTS/fig5_$name.log" 2>&1 &
   done
-  wait  # the fig5 jobs and, under jaco_fig5, the SelMo run
+  local rc=0
+  # Its own wait first: a bare `wait` forgets the exit statuses of the jobs it reaps.
+  if [ -n "$selmo_pid" ] && ! wait "$selmo_pid"; then
+    echo "fig5: the JACO SelMo run failed (jaco_selmo.log)"; rc=1
+  fi
+  wait
   local groups=() runs
   for name in early mid late none; do
     runs=$(ls -d "$RESULTS"/runs/fig5/jaco__rhpo_"$name"__* 2>/dev/null | paste -sd,)
@@ -142,7 +147,8 @@ fig5() {
   runs=$(ls -d "$RESULTS"/runs/fig5/jaco__sacx__* 2>/dev/null | paste -sd,)
   [ -n "$runs" ] && groups+=("sacx=$runs")
   [ ${#groups[@]} -gt 0 ] || { echo "fig5: no runs to plot"; return 1; }
-  python3 common.py plot-curves --out "$RESULTS/fig5.png" "${groups[@]}"
+  python3 common.py plot-curves --out "$RESULTS/fig5.png" "${groups[@]}" || rc=1
+  return $rc
 }
 
 # jaco_selmo and fig5 side by side on one card: Fig 5's bank-free runs and each RHPO phase start
@@ -160,14 +166,15 @@ pack() {
   local run; run=$(jaco_run)
   if [ -n "$run" ]; then
     rm -rf "$RESULTS/bank_subset"
-    python3 - "$run/bank" "$RESULTS/bank_subset" <<'EOF'
+    python3 - "$run/bank" "$RESULTS/bank_subset" $FIG5_PHASE_ENDS <<'EOF'
 import sys, numpy as np, selmo_mjx
 bank = selmo_mjx.load_bank(sys.argv[1])
-# First, middle and last snapshot of each of RHPO's phases (episodes [0, 10K), [10K, 20K), [20K, 30K)),
-# and the bank's last.
+# First, middle and last snapshot of each of RHPO's phases (episodes [0, end1), [end1, end2),
+# [end2, end3) of FIG5_PHASE_ENDS), and the bank's last.
+ends = [0, *map(int, sys.argv[3:])]
 picks = {len(bank) - 1}
-for lo in (0, 10_000, 20_000):
-    idx = np.flatnonzero((bank.episodes >= lo) & (bank.episodes < lo + 10_000))
+for lo, hi in zip(ends, ends[1:]):
+    idx = np.flatnonzero((bank.episodes >= lo) & (bank.episodes < hi))
     if idx.size:
         picks.update(int(i) for i in idx[[0, len(idx) // 2, -1]])
 selmo_mjx.export_bank(sys.argv[1], sys.argv[2], indices=sorted(picks))
