@@ -5,7 +5,7 @@
 #   bash benchmarks/gpu_queue.sh prepare                 # here: copies of the "before" revisions
 #   bash benchmarks/gpu_queue.sh run STEP...             # on the GPU machine, in the foreground
 #   setsid nohup bash benchmarks/gpu_queue.sh run all > /tmp/queue.out 2>&1 < /dev/null &
-#   bash benchmarks/gpu_queue.sh pack 500                # wait <= 500 s for the queue, then pack
+#   bash benchmarks/gpu_queue.sh pack 500 30             # wait <= 500 s for the queue, packing every 30 s
 #
 # Steps (in `all`'s order; each writes STEP.log, and STEP.json where it measures, under $RESULTS):
 #   learner      SelMo learner alone, OP3 and JACO, with a profile: the parallel-scan Retrace (3d22db2)
@@ -24,8 +24,10 @@
 #                bank holds its skills, so the pair should take about the JACO run plus RHPO late,
 #                not the sum of all (a prediction; not yet timed on a GPU)
 #   pack         small outputs (logs, JSON, CSVs, PNGs, TensorBoard events; no checkpoints or bank
-#                chunks) and a bank subset (first, middle, last of each phase, and the last) into
-#                $PACK_DIR
+#                chunks) into results.tgz, a bank subset (first, middle, last of each phase, and the
+#                last) into bank_subset.tgz, profile traces apart (with trace_summary.py's text in
+#                results.tgz) into profile.tgz, all in $PACK_DIR; each archive replaced atomically,
+#                so one packed while the lease ends mid-call is whole
 # `run all` is every step in this order: longer than one 30-minute session, so name the steps.
 #
 # Environment: RESULTS (default /tmp/gpu_queue), PACK_DIR (default $OUT, else $RESULTS/pack),
@@ -159,12 +161,24 @@ jaco_fig5() {
   fig5 "$pid"
 }
 
+tgz() {  # tgz DST ARGS...: tar -czf ARGS into DST, replacing DST only once the archive is whole
+  # Exit status 1 is tar's "a file changed as we read it" (a running job's log): the archive is whole.
+  tar --warning=no-file-changed -czf "$1.part" "${@:2}"
+  [ $? -le 1 ] && mv "$1.part" "$1"
+}
+
 pack() {
   local dst=${PACK_DIR:-${OUT:-$RESULTS/pack}}
   mkdir -p "$dst"
-  tar -C "$RESULTS" --exclude=checkpoints --exclude='*.msgpack' --exclude=bank_subset -czf "$dst/results.tgz" . || return 1
+  local trace
+  for trace in "$RESULTS"/profile/*/; do  # a trace can be large: its summary travels in results.tgz
+    [ -d "$trace" ] && python3 benchmarks/trace_summary.py "$trace" 25 > "$RESULTS/trace_summary_$(basename "$trace").txt" 2>&1
+  done
+  tgz "$dst/results.tgz" -C "$RESULTS" --exclude=checkpoints --exclude='*.msgpack' --exclude=bank_subset \
+    --exclude=profile . || return 1
+  if [ -d "$RESULTS/profile" ]; then tgz "$dst/profile.tgz" -C "$RESULTS" profile || return 1; fi
   local run; run=$(jaco_run)
-  if [ -n "$run" ]; then
+  if [ -n "$run" ] && [ -f "$run/bank/manifest.json" ]; then
     rm -rf "$RESULTS/bank_subset"
     python3 - "$run/bank" "$RESULTS/bank_subset" $FIG5_PHASE_ENDS <<'EOF'
 import sys, numpy as np, selmo_mjx
@@ -180,7 +194,7 @@ for lo, hi in zip(ends, ends[1:]):
 selmo_mjx.export_bank(sys.argv[1], sys.argv[2], indices=sorted(picks))
 EOF
     [ $? -eq 0 ] || return 1
-    tar -C "$RESULTS" -czf "$dst/bank_subset.tgz" bank_subset || return 1
+    tgz "$dst/bank_subset.tgz" -C "$RESULTS" bank_subset || return 1
   fi
   ls -la "$dst"
 }
@@ -194,9 +208,15 @@ case "${1:-}" in
     done
     du -sh .gpu
     ;;
-  pack)  # pack [WAIT_S]: wait until the queue is DONE or WAIT_S seconds passed, then pack what exists
-    deadline=$((SECONDS + ${2:-0}))
-    until grep -qs DONE "$RESULTS/queue.log" || [ $SECONDS -ge $deadline ]; do sleep 5; done
+  pack)  # pack [WAIT_S [EVERY_S]]: wait until the queue is DONE or WAIT_S seconds passed, then pack
+    # what exists; with EVERY_S, also pack every EVERY_S seconds while waiting, so that a lease
+    # ending mid-call still brings back the last archives.
+    deadline=$((SECONDS + ${2:-0})) every=${3:-0}
+    next=$((SECONDS + every))
+    until grep -qs DONE "$RESULTS/queue.log" || [ $SECONDS -ge $deadline ]; do
+      sleep 5
+      if [ "$every" -gt 0 ] && [ $SECONDS -ge $next ]; then pack > /dev/null; next=$((SECONDS + every)); fi
+    done
     tail -n 30 "$RESULTS/queue.log"
     pack
     ;;
