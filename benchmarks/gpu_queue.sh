@@ -170,9 +170,14 @@ tgz() {  # tgz DST ARGS...: tar -czf ARGS into DST, replacing DST only once the 
 pack() {
   local dst=${PACK_DIR:-${OUT:-$RESULTS/pack}}
   mkdir -p "$dst"
-  local trace
+  local trace summary
   for trace in "$RESULTS"/profile/*/; do  # a trace can be large: its summary travels in results.tgz
-    [ -d "$trace" ] && python3 benchmarks/trace_summary.py "$trace" 25 > "$RESULTS/trace_summary_$(basename "$trace").txt" 2>&1
+    [ -d "$trace" ] || continue
+    summary=$RESULTS/trace_summary_$(basename "$trace").txt
+    # Summarised again only when a file of the trace is newer (pack runs every EVERY_S seconds).
+    if [ ! -f "$summary" ] || [ -n "$(find "$trace" -type f -newer "$summary" | head -1)" ]; then
+      python3 benchmarks/trace_summary.py "$trace" 25 > "$summary" 2>&1
+    fi
   done
   tgz "$dst/results.tgz" -C "$RESULTS" --exclude=checkpoints --exclude='*.msgpack' --exclude=bank_subset \
     --exclude=profile . || return 1
