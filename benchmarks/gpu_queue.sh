@@ -17,21 +17,24 @@
 #                at seed 1; their loss curves as JSON lines (benchmarks/tb_scalars.py)
 #   jaco_selmo   JACO SelMo for $JACO_EPISODES episodes (default 35K: past the paper's lifting
 #                window and RHPO's late phase), evaluated, with its timeline
-#   fig5         RHPO early/mid/late/none on lift_red with skills from jaco_selmo's bank, and SAC-X:
-#                one process each, its $FIG5_NUM_SEEDS seeds batched (--num-seeds), $FIG5_ENV_STEPS env
+#   fig5         RHPO early/mid/late/none on lift_red with skills from jaco_selmo's bank (or
+#                $FIG5_BANK), and SAC-X ($FIG5_JOBS picks among sacx none early mid late): one
+#                process each, its $FIG5_NUM_SEEDS seeds batched (--num-seeds), $FIG5_ENV_STEPS env
 #                steps per seed, $FIG5_CONCURRENT processes at once
 #   jaco_fig5    jaco_selmo and fig5 at once (not in `all`): each Fig 5 job starts as soon as the
 #                bank holds its skills, so the pair should take about the JACO run plus RHPO late,
 #                not the sum of all (a prediction; not yet timed on a GPU)
 #   pack         small outputs (logs, JSON, CSVs, PNGs, TensorBoard events; no checkpoints or bank
-#                chunks) into results.tgz, a bank subset (first, middle, last of each phase, and the
-#                last) into bank_subset.tgz, profile traces apart (with trace_summary.py's text in
-#                results.tgz) into profile.tgz, all in $PACK_DIR; each archive replaced atomically,
-#                so one packed while the lease ends mid-call is whole
+#                chunks) into results.tgz, a bank subset ($SUBSET_PER_PHASE snapshots spread over each
+#                phase, and the last: enough for a later lease's fig5 with FIG5_BANK) into
+#                bank_subset.tgz, profile traces apart (with trace_summary.py's text in results.tgz)
+#                into profile.tgz, all in $PACK_DIR; each archive replaced atomically, so one packed
+#                while the lease ends mid-call is whole
 # `run all` is every step in this order: longer than one 30-minute session, so name the steps.
 #
 # Environment: RESULTS (default /tmp/gpu_queue), PACK_DIR (default $OUT, else $RESULTS/pack),
 # FIG5_PHASE_ENDS (default "10000 20000 30000"; set it with RHPO_ARGS' --early/--mid/--late),
+# FIG5_JOBS, FIG5_BANK (a bank folder, e.g. an earlier lease's bank_subset), SUBSET_PER_PHASE (8),
 # LEARNER_ENVS (default "op3 jaco": the envs of the three learner steps),
 # SELMO_ARGS / RHPO_ARGS / SACX_ARGS: extra flags for every selmo_mjx.py / rhpo_mjx.py / sacx_mjx.py
 # run (e.g. tiny sizes for a dry run on a CPU).
@@ -44,6 +47,9 @@ FIG5_NUM_SEEDS=${FIG5_NUM_SEEDS:-5}
 FIG5_ENV_STEPS=${FIG5_ENV_STEPS:-20000000}
 FIG5_CONCURRENT=${FIG5_CONCURRENT:-1}
 FIG5_PHASE_ENDS=${FIG5_PHASE_ENDS:-10000 20000 30000}  # episodes at which early, mid, late end (rhpo's defaults)
+FIG5_JOBS=${FIG5_JOBS:-sacx none early mid late}
+FIG5_BANK=${FIG5_BANK:-}
+SUBSET_PER_PHASE=${SUBSET_PER_PHASE:-8}  # > rhpo's 5 skills, so a returned subset can serve a later fig5
 LEARNER_ENVS=${LEARNER_ENVS:-op3 jaco}
 SELMO_ARGS=${SELMO_ARGS:-}
 RHPO_ARGS=${RHPO_ARGS:-}
@@ -91,13 +97,19 @@ jaco_selmo() {
   python3 benchmarks/tb_scalars.py "$(jaco_run)" > "$RESULTS/jaco_selmo_scalars.jsonl"
 }
 
-bank_episodes() {  # the episode count of the JACO run's newest snapshot; 0 while there is none
+fig5_bank() {  # the bank Fig 5's RHPO runs take their skills from: $FIG5_BANK, else the JACO run's
+  if [ -n "$FIG5_BANK" ]; then echo "$FIG5_BANK"; return; fi
   local run; run=$(jaco_run)
-  [ -n "$run" ] && [ -f "$run/bank/manifest.json" ] || { echo 0; return; }
+  [ -n "$run" ] && echo "$run/bank"
+}
+
+bank_episodes() {  # the episode count of Fig 5's bank's newest snapshot; 0 while there is none
+  local bank; bank=$(fig5_bank)
+  [ -n "$bank" ] && [ -f "$bank/manifest.json" ] || { echo 0; return; }
   # The manifest is replaced atomically after each snapshot's chunk is written, so it can be read
   # while selmo_mjx.py runs.
   python3 -c 'import json, sys; c = json.load(open(sys.argv[1]))["chunks"]; print(c[-1]["episodes"][-1] if c else 0)' \
-    "$run/bank/manifest.json" 2>/dev/null || echo 0
+    "$bank/manifest.json" 2>/dev/null || echo 0
 }
 
 wait_for_bank() {  # wait_for_bank EPISODES [PID]: until the bank reaches EPISODES; fail if PID (the run) ends short
@@ -122,14 +134,16 @@ fig5() {
     need=$((ends[i] > 0 ? ends[i] - 1 : 0)); i=$((i + 1))  # RHPO wants the last snapshot at >= end - 1
     jobs+=("rhpo_$phase|$need|rhpo_mjx.py --phase $phase --seed 1 --num-seeds $FIG5_NUM_SEEDS $RHPO_ARGS")
   done
-  local job name cmd
+  local job name cmd slots=$FIG5_CONCURRENT
+  [ -n "$selmo_pid" ] && slots=$((slots + 1))  # the SelMo run is one of the shell's jobs too
   for job in "${jobs[@]}"; do
     name=${job%%|*}; need=${job#*|}; need=${need%%|*}; cmd=${job##*|}
+    [[ " $FIG5_JOBS " == *" ${name#rhpo_} "* ]] || continue
     if [ "$need" -gt 0 ]; then
       wait_for_bank "$need" "$selmo_pid" || { echo "fig5: the JACO bank ends before episode $need; $name not run"; continue; }
-      cmd="$cmd --bank $(jaco_run)"
+      cmd="$cmd --bank $(fig5_bank)"
     fi
-    while [ "$(jobs -rp | wc -l)" -ge "$((FIG5_CONCURRENT + ${selmo_pid:+1}))" ]; do wait -n; done
+    while [ "$(jobs -rp | wc -l)" -ge "$slots" ]; do wait -n; done
     echo "[$(date +%T)] $cmd"
     # Memory on demand: the processes sharing the card have different needs.
     XLA_PYTHON_CLIENT_PREALLOCATE=false python3 $cmd --total-env-steps "$FIG5_ENV_STEPS" --checkpoint-every 0 \
@@ -185,17 +199,18 @@ pack() {
   local run; run=$(jaco_run)
   if [ -n "$run" ] && [ -f "$run/bank/manifest.json" ]; then
     rm -rf "$RESULTS/bank_subset"
-    python3 - "$run/bank" "$RESULTS/bank_subset" $FIG5_PHASE_ENDS <<'EOF'
+    # On the CPU: a second process on the card could take memory from the running jobs.
+    JAX_PLATFORMS=cpu python3 - "$run/bank" "$RESULTS/bank_subset" "$SUBSET_PER_PHASE" $FIG5_PHASE_ENDS <<'EOF'
 import sys, numpy as np, selmo_mjx
 bank = selmo_mjx.load_bank(sys.argv[1])
-# First, middle and last snapshot of each of RHPO's phases (episodes [0, end1), [end1, end2),
-# [end2, end3) of FIG5_PHASE_ENDS), and the bank's last.
-ends = [0, *map(int, sys.argv[3:])]
+# SUBSET_PER_PHASE snapshots spread evenly over each of RHPO's phases (episodes [0, end1),
+# [end1, end2), [end2, end3) of FIG5_PHASE_ENDS), first and last included, and the bank's last.
+per_phase, ends = int(sys.argv[3]), [0, *map(int, sys.argv[4:])]
 picks = {len(bank) - 1}
 for lo, hi in zip(ends, ends[1:]):
     idx = np.flatnonzero((bank.episodes >= lo) & (bank.episodes < hi))
     if idx.size:
-        picks.update(int(i) for i in idx[[0, len(idx) // 2, -1]])
+        picks.update(int(i) for i in idx[np.linspace(0, idx.size - 1, per_phase).round().astype(int)])
 selmo_mjx.export_bank(sys.argv[1], sys.argv[2], indices=sorted(picks))
 EOF
     [ $? -eq 0 ] || return 1
