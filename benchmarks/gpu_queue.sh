@@ -97,10 +97,10 @@ jaco_selmo() {
   python3 benchmarks/tb_scalars.py "$(jaco_run)" > "$RESULTS/jaco_selmo_scalars.jsonl"
 }
 
+jaco_bank() { local run; run=$(jaco_run); [ -n "$run" ] && echo "$run/bank"; }
+
 fig5_bank() {  # the bank Fig 5's RHPO runs take their skills from: $FIG5_BANK, else the JACO run's
-  if [ -n "$FIG5_BANK" ]; then echo "$FIG5_BANK"; return; fi
-  local run; run=$(jaco_run)
-  [ -n "$run" ] && echo "$run/bank"
+  if [ -n "$FIG5_BANK" ]; then echo "$FIG5_BANK"; else jaco_bank; fi
 }
 
 bank_episodes() {  # the episode count of Fig 5's bank's newest snapshot; 0 while there is none
@@ -126,7 +126,11 @@ wait_for_bank() {  # wait_for_bank EPISODES [PID]: until the bank reaches EPISOD
 # (SELMO_PID, the jaco_fig5 step) SAC-X and RHPO none start at once and early, mid, late as the
 # bank grows; after a finished jaco_selmo they all start at once.
 fig5() {
-  local selmo_pid=${1:-}
+  local selmo_pid=${1:-} known
+  for known in $FIG5_JOBS; do
+    case $known in sacx | none | early | mid | late) ;;
+      *) echo "fig5: unknown job '$known' in FIG5_JOBS; pick among sacx none early mid late"; return 2 ;; esac
+  done
   local jobs=()  # "log name|bank episodes needed|script and flags"
   jobs+=("sacx|0|sacx_mjx.py --seed 1 --num-seeds $FIG5_NUM_SEEDS $SACX_ARGS")
   local phase need ends=(0 $FIG5_PHASE_ENDS) i=0
@@ -196,11 +200,11 @@ pack() {
   tgz "$dst/results.tgz" -C "$RESULTS" --exclude=checkpoints --exclude='*.msgpack' --exclude=bank_subset \
     --exclude=profile . || return 1
   if [ -d "$RESULTS/profile" ]; then tgz "$dst/profile.tgz" -C "$RESULTS" profile || return 1; fi
-  local run; run=$(jaco_run)
-  if [ -n "$run" ] && [ -f "$run/bank/manifest.json" ]; then
+  local bank; bank=$(jaco_bank)
+  if [ -n "$bank" ] && [ -f "$bank/manifest.json" ]; then
     rm -rf "$RESULTS/bank_subset"
     # On the CPU: a second process on the card could take memory from the running jobs.
-    JAX_PLATFORMS=cpu python3 - "$run/bank" "$RESULTS/bank_subset" "$SUBSET_PER_PHASE" $FIG5_PHASE_ENDS <<'EOF'
+    JAX_PLATFORMS=cpu python3 - "$bank" "$RESULTS/bank_subset" "$SUBSET_PER_PHASE" $FIG5_PHASE_ENDS <<'EOF'
 import sys, numpy as np, selmo_mjx
 bank = selmo_mjx.load_bank(sys.argv[1])
 # SUBSET_PER_PHASE snapshots spread evenly over each of RHPO's phases (episodes [0, end1),
