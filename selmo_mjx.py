@@ -80,6 +80,8 @@ class Args:
     """Environment name for `envs.make` (op3, jaco)."""
     episode_length: Optional[int] = None
     """Override of the env's episode length in control steps (None: the env's default)."""
+    env_config: tuple[str, ...] = ()
+    """Overrides of the env's Config as KEY=VALUE, values in JSON (e.g. wide_observation_bounds=true)."""
     track: bool = False
     """Also log to Weights & Biases (CleanRL convention; TensorBoard is always written)."""
     wandb_project_name: str = "selmo-mjx"
@@ -155,6 +157,8 @@ class Args:
     """Curiosity reward scale: r = tanh(eta_r * err^2) (paper: 10)."""
     reward_mean_over_dims: bool = True
     """err^2 is the mean over state dimensions (True) or their sum (False)."""
+    reward_exclude: tuple[str, ...] = ()
+    """Observation groups (names in env.obs_slices) left out of the reward's err^2; the model still predicts them."""
 
     # -- MPO (acme defaults unless the paper says otherwise) --
     policy_lr: float = 3e-4
@@ -175,14 +179,14 @@ class Args:
     """KL bound of the non-parametric E-step policy (acme: 0.1)."""
     epsilon_mean: float = 0.0025
     """KL bound on the policy mean (acme: 0.0025)."""
-    epsilon_stddev: float = 1e-6
-    """KL bound on the policy stddev (acme: 1e-6)."""
+    epsilon_stddev: float = 1e-5
+    """KL bound on the policy stddev per target period (acme: 1e-6; README, Choices and deviations)."""
     init_log_temperature: float = 10.0
     """Initial temperature dual, softplus space (acme: 10)."""
     init_log_alpha_mean: float = 10.0
     """Initial mean-KL dual, softplus space (acme: 10)."""
-    init_log_alpha_stddev: float = 1000.0
-    """Initial stddev-KL dual, softplus space (acme: 1000)."""
+    init_log_alpha_stddev: float = 10.0
+    """Initial stddev-KL dual, softplus space (acme: 1000, which Adam at dual_lr needs ~1e5 steps to move)."""
     per_dim_constraining: bool = True
     """Constrain the KL per action dimension (acme default)."""
     action_penalization: bool = True
@@ -391,10 +395,33 @@ def world_model_errors(model_params, model: WorldModel, obs_n, action, next_obs_
     return jnp.square(pred - next_obs_n)
 
 
-def curiosity_reward(sq_err, eta_r: float, mean_over_dims: bool = True):
-    """r = tanh(eta_r * err^2), err^2 averaged (or summed) over state dimensions."""
-    err = jnp.mean(sq_err, axis=-1) if mean_over_dims else jnp.sum(sq_err, axis=-1)
-    return jnp.tanh(eta_r * err)
+def curiosity_reward(sq_err, eta_r: float, mean_over_dims: bool = True, dim_weights=None):
+    """r = tanh(eta_r * err^2), err^2 averaged (or summed) over the state dimensions that
+    `dim_weights` ([state_dim] of 0/1, default all ones) keeps."""
+    w = jnp.ones(sq_err.shape[-1]) if dim_weights is None else dim_weights
+    err = jnp.sum(sq_err * w, axis=-1)
+    return jnp.tanh(eta_r * (err / jnp.maximum(jnp.sum(w), 1.0) if mean_over_dims else err))
+
+
+def group_matrix(obs_slices: dict, state_dim: int) -> np.ndarray:
+    """[state_dim, groups] 0/1: which observation group (env.obs_slices, in order) holds each dimension."""
+    g = np.zeros((state_dim, len(obs_slices)), np.float32)
+    for j, sl in enumerate(obs_slices.values()):
+        g[sl, j] = 1.0
+    return g
+
+
+def curiosity_group_stats(sq_err, groups, eta_r: float, mean_over_dims: bool, dim_weights):
+    """What each observation group adds to the curiosity reward, for diagnostics.
+
+    sq_err [..., D] and groups [D, G] (`group_matrix`). Returns (err [G], reward_without [G]):
+    each group's summed squared error averaged over the batch (its share is err / err.sum()), and
+    the mean reward if that group were also left out of err^2.
+    """
+    err = jnp.mean(sq_err.reshape(-1, sq_err.shape[-1]), axis=0) @ groups
+    without = dim_weights[:, None] * (1.0 - groups)  # [D, G]: the reward's dimensions minus group g
+    r_without = jax.vmap(lambda w: jnp.mean(curiosity_reward(sq_err, eta_r, mean_over_dims, w)), in_axes=1)(without)
+    return err, r_without
 
 
 def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount):
@@ -715,6 +742,8 @@ def make_learner(args: Args, env) -> Learner:
     critic_tx = optax.chain(clip, optax.adam(args.critic_lr))
     dual_tx = optax.chain(clip, optax.adam(args.dual_lr))
     norm = lambda o: normalize_obs(o, low, high)
+    reward_weights = jnp.asarray(reward_dim_weights(args, env))
+    groups = jnp.asarray(group_matrix(env.obs_slices, obs_size))
 
     def init(key) -> TrainState:
         k_env, k_m, k_p, k_c, key = jax.random.split(key, 5)
@@ -784,14 +813,22 @@ def make_learner(args: Args, env) -> Learner:
         """One Adam step of f_dyn on `batch` (this device's B/D share: gradients are averaged over
         devices); returns the batch's curiosity labels from the model BEFORE the step (paper)."""
         (loss, sq), grads = jax.value_and_grad(model_loss, has_aux=True)(ts.model_params, batch)
-        reward = curiosity_reward(sq, args.eta_r, args.reward_mean_over_dims)
+        reward = curiosity_reward(sq, args.eta_r, args.reward_mean_over_dims, reward_weights)
         updates, model_opt = model_tx.update(mean_over_devices(grads), ts.model_opt, ts.model_params)
         ts = ts._replace(model_params=optax.apply_updates(ts.model_params, updates), model_opt=model_opt,
                          model_steps=ts.model_steps + 1)
         reward_max = jnp.max(reward) if D == 1 else jax.lax.pmax(jnp.max(reward), AXIS)
-        return ts, reward, {"losses/model_loss": mean_over_devices(loss),
-                            "curiosity/reward_mean": mean_over_devices(jnp.mean(reward)),
-                            "curiosity/reward_max": reward_max}
+        # Which observation groups the reward comes from: each group's share of the squared error,
+        # and the reward without it (a group the model cannot predict dominates the reward).
+        group_err, r_without = mean_over_devices(
+            curiosity_group_stats(sq, groups, args.eta_r, args.reward_mean_over_dims, reward_weights))
+        share = group_err / jnp.maximum(jnp.sum(group_err), 1e-12)
+        stats = {"losses/model_loss": mean_over_devices(loss),
+                 "curiosity/reward_mean": mean_over_devices(jnp.mean(reward)), "curiosity/reward_max": reward_max}
+        for j, name in enumerate(env.obs_slices):
+            stats[f"curiosity_share/{name}"] = share[j]
+            stats[f"curiosity_without/{name}"] = r_without[j]
+        return ts, reward, stats
 
     def model_sample(ts: TrainState, key):
         """This device's B/D D_M indices of the model step with `key`; ok if EVERY device has enough."""
@@ -809,8 +846,7 @@ def make_learner(args: Args, env) -> Learner:
             return ts._replace(model_replay=model_replay, policy_replay=policy_replay), stats
 
         def skip(ts):
-            z = jnp.zeros((), jnp.float32)
-            return ts, {"losses/model_loss": z, "curiosity/reward_mean": z, "curiosity/reward_max": z}
+            return ts, jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: update(ts)[1]))
 
         ts, stats = jax.lax.cond(ok, update, skip, ts)
         return ts, (ok, stats)
@@ -1007,9 +1043,39 @@ def get_learner(args: Args):
     return _LEARNERS[key]
 
 
+def parse_env_config(items: Sequence[str]) -> dict:
+    """{key: value} of KEY=VALUE strings, each value read as JSON (a bare word stays a string)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--env-config {item!r} is not KEY=VALUE (e.g. wide_observation_bounds=true)")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out
+
+
 def make_env(args: Args):
-    overrides = {} if args.episode_length is None else {"episode_length": args.episode_length}
+    overrides = parse_env_config(args.env_config)
+    if args.episode_length is not None:
+        overrides["episode_length"] = args.episode_length
     return envs.make(args.env, **overrides)
+
+
+def reward_dim_weights(args: Args, env) -> np.ndarray:
+    """[state_dim] 0/1: the dimensions whose error the curiosity reward counts (--reward-exclude)."""
+    unknown = sorted(set(args.reward_exclude) - set(env.obs_slices))
+    if unknown:
+        raise ValueError(f"--reward-exclude {' '.join(unknown)}: not an observation group of {args.env}; "
+                         f"groups: {' '.join(env.obs_slices)}")
+    w = np.ones(env.observation_size, np.float32)
+    for name in args.reward_exclude:
+        w[env.obs_slices[name]] = 0.0
+    if not w.any():
+        raise ValueError("--reward-exclude leaves no observation dimension for the curiosity reward")
+    return w
 
 
 # =============================================================================================
@@ -1281,6 +1347,8 @@ def args_from_config(config: dict) -> Args:
     """The Args of a saved run config (config.json or a bank's), ignoring unknown keys."""
     known = {f.name for f in dataclasses.fields(Args)}
     config = {"num_devices": 1, **config}  # runs from before --num-devices were single-device
+    if "env_config" not in config and config.get("env") == "jaco":  # runs from before the reach bounds
+        config["env_config"] = ["wide_observation_bounds=true"]
     return Args(**{k: v for k, v in config.items() if k in known})
 
 

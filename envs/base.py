@@ -9,7 +9,7 @@ What every env provides:
     of `ctrl_dt` seconds made of `n_substeps` physics steps.
   - `state.metrics[task]` for every name in `task_names`: each task reward at every step.
   - `observation_bounds`: fixed (low, high) per observation dimension, used by the algorithms to
-    normalise observations into [-1, 1].
+    normalise observations into [-1, 1]; `obs_slices` names the observation's parts (groups).
   - `episode_length` in control steps, and `render(...)` to RGB frames.
 
 `wrap_for_training` adds the episode limit, batching and an auto-reset that draws a FRESH random
@@ -48,6 +48,7 @@ class MjxEnv(Env):
     """A MuJoCo model stepped with MJX under Brax's `Env` contract."""
 
     task_names: tuple[str, ...] = ()
+    obs_slices: dict[str, slice] = {}  # name -> slice of the observation, in order, covering it
 
     def __init__(self, mj_model: mujoco.MjModel, ctrl_dt: float, sim_dt: float, episode_length: int):
         n_substeps = round(ctrl_dt / sim_dt)

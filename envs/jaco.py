@@ -20,8 +20,16 @@ Observation (72, float32), in the paper's order (Table "JACO"); `OBS_SLICES` nam
   *_angvel              3  cube angular velocity, world frame (rad/s)
   *_proptype            5  one-hot prop type; cubes are type 0, so (1, 0, 0, 0, 0)
   *_dimensions          3  cube edge lengths (m), (0.05, 0.05, 0.05)
-`observation_bounds` are fixed boxes (joint ranges, 2x the servo speed limits, the reachable
-workspace, ...); velocities and touch forces can exceed theirs briefly under impacts.
+`observation_bounds` are fixed boxes of what the robot reaches, so that a normalised dimension
+uses most of [-1, 1] (SelMo's curiosity reward weighs each dimension by its normalised error):
+joint ranges + 0.1 rad; 1.5x the servo speed limits; touch 0..30 N (a held scripted grasp presses
+14 N per finger, 28 N at most); the pinch site's reach; cube centres in the bin region (x, y within
++-0.25 m, the rim is at +-0.22; z 0..0.45 m, so a 5 cm lift moves the normalised height by 0.22);
+rel_pos as cube box minus pinch-site box; cube speeds 1 m/s, spins 10 rad/s. Measured in C MuJoCo
+from resets under Gaussian (std 0.7), uniform and held-uniform random actions and scripted grasps
+and presses (28,000 steps): outside the bounds fell 0.56% of the touch values (impacts and
+presses, which clip) and no other value. `wide_observation_bounds` restores the
+earlier boxes (cubes +-1 m, rel_pos +-2 m, touch 20 N, 2x speed limits), for ablations.
 
 Action (9) in [-1, 1] (clipped): joint VELOCITY targets, arm joints 1..6 then fingers 1..3,
 scaled by each joint's speed limit (36 deg/s for joints 1-3, 48 deg/s for 4-6, the Kinova
@@ -130,16 +138,21 @@ class Config:
     """lift: the cube's centre this far (m) above its resting height."""
     move_speed: float = 0.05
     """move_red: the red cube's linear speed above this (m/s)."""
-    touch_bound: float = 20.0
-    """Upper bound (N) of a fingertip touch reading for observation normalisation."""
-    cube_linvel_bound: float = 2.0
+    touch_bound: float = 30.0
+    """Upper bound (N) of a fingertip touch reading for observation normalisation (a held grasp
+    reads ~14 N per finger, at most 28 N; harder presses and impacts clip)."""
+    cube_linvel_bound: float = 1.0
     """|cube linear velocity| bound (m/s) for observation normalisation."""
-    cube_angvel_bound: float = 20.0
+    cube_angvel_bound: float = 10.0
     """|cube angular velocity| bound (rad/s) for observation normalisation."""
+    wide_observation_bounds: bool = False
+    """Normalise with the earlier, wider boxes (cube x/y +-1 m, z -0.1..1.2 m, rel_pos +-2 m, touch
+    20 N, cube speed 2 m/s, spin 20 rad/s, 2x the servo speed limits) instead of the reach boxes."""
 
 
 class Jaco(MjxEnv):
     task_names = ("reach_red", "reach_blue", "lift_red", "lift_blue", "move_red")
+    obs_slices = OBS_SLICES
 
     def __init__(self, **overrides):
         self.config = config = replace_config(Config(), overrides)
@@ -175,18 +188,35 @@ class Jaco(MjxEnv):
 
     @property
     def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        c, m = self.config, self.mj_model
-        rng = m.jnt_range[:9]
-        vel = 2.0 * self._vmax
-        # The hand reaches ~0.9 m from the base at (0, 0.4, 0); its colliders stop at the floor.
+        if self.config.wide_observation_bounds:
+            return self._wide_observation_bounds()
+        c, rng = self.config, self.mj_model.jnt_range[:9]
+        vel = 1.5 * self._vmax  # servos hold their limit; impacts briefly exceed it (measured max 1.42x)
+        # The pinch site's reach (measured -0.73..0.62, -0.43..0.99, -0.02..1.19 under random
+        # actions), and the bin region that the cubes stay in unless thrown out.
+        hand_lo, hand_hi = np.array([-0.8, -0.5, -0.05]), np.array([0.8, 1.1, 1.2])
+        cube_lo, cube_hi = np.array([-0.25, -0.25, 0.0]), np.array([0.25, 0.25, 0.45])
+        return self._bounds(rng, vel, c.touch_bound, hand_lo, hand_hi, cube_lo, cube_hi, c.cube_linvel_bound,
+                            c.cube_angvel_bound)
+
+    def _wide_observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The boxes before the reach bounds: the arm's whole reach sphere for hand and cubes."""
+        rng = self.mj_model.jnt_range[:9]
         work_lo, work_hi = np.array([-1.0, -0.6, -0.1]), np.array([1.0, 1.4, 1.2])
-        lo = [rng[:6, 0] - 0.1, -vel[:6], rng[6:, 0] - 0.1, -vel[6:], np.zeros(3), work_lo]
-        hi = [rng[:6, 1] + 0.1, vel[:6], rng[6:, 1] + 0.1, vel[6:], np.full(3, c.touch_bound), work_hi]
+        cube_lo, cube_hi = np.array([-1.0, -1.0, -0.1]), np.array([1.0, 1.0, 1.2])
+        return self._bounds(rng, 2.0 * self._vmax, 20.0, work_lo, work_hi, cube_lo, cube_hi, 2.0, 20.0,
+                            rel_lo=work_lo - work_hi, rel_hi=work_hi - work_lo)
+
+    @staticmethod
+    def _bounds(rng, vel, touch, hand_lo, hand_hi, cube_lo, cube_hi, linvel, angvel, rel_lo=None, rel_hi=None):
+        """(low, high) in observation order from the boxes of each part."""
+        rel_lo = cube_lo - hand_hi if rel_lo is None else rel_lo
+        rel_hi = cube_hi - hand_lo if rel_hi is None else rel_hi
+        lo = [rng[:6, 0] - 0.1, -vel[:6], rng[6:, 0] - 0.1, -vel[6:], np.zeros(3), hand_lo]
+        hi = [rng[:6, 1] + 0.1, vel[:6], rng[6:, 1] + 0.1, vel[6:], np.full(3, touch), hand_hi]
         for _ in CUBES:
-            lo += [work_lo - work_hi, np.array([-1.0, -1.0, -0.1]), -np.ones(4), np.full(3, -c.cube_linvel_bound),
-                   np.full(3, -c.cube_angvel_bound), np.zeros(5), np.zeros(3)]
-            hi += [work_hi - work_lo, np.array([1.0, 1.0, 1.2]), np.ones(4), np.full(3, c.cube_linvel_bound),
-                   np.full(3, c.cube_angvel_bound), np.ones(5), np.full(3, 0.1)]
+            lo += [rel_lo, cube_lo, -np.ones(4), np.full(3, -linvel), np.full(3, -angvel), np.zeros(5), np.zeros(3)]
+            hi += [rel_hi, cube_hi, np.ones(4), np.full(3, linvel), np.full(3, angvel), np.ones(5), np.full(3, 0.1)]
         return np.concatenate(lo).astype(np.float32), np.concatenate(hi).astype(np.float32)
 
     def reset(self, rng: jax.Array) -> State:

@@ -85,6 +85,7 @@ class Config:
 
 class OP3(MjxEnv):
     task_names = ("walk_forward", "walk_backward")
+    obs_slices = OBS_SLICES
 
     def __init__(self, **overrides):
         self.config = config = replace_config(Config(), overrides)

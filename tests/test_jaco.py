@@ -113,6 +113,36 @@ def test_observation_layout_and_bounds(env, first_state):
     low, high = env.observation_bounds
     assert low.shape == high.shape == (72,) and np.all(low < high)
     assert np.all((obs >= low) & (obs <= high))
+    # The cube boxes are the bin region: a 5 cm lift is a large step in normalised height (the
+    # curiosity reward sees it), where the arm's whole reach sphere made it 0.077.
+    for name in ("red", "blue"):
+        z = OBS_SLICES[f"{name}_pos"].start + 2
+        assert 2 * 0.05 / (high[z] - low[z]) >= 0.2
+    wide_low, wide_high = envs.make("jaco", wide_observation_bounds=True).observation_bounds
+    assert 2 * 0.05 / (wide_high[z] - wide_low[z]) < 0.08
+
+
+def _outside(obs, bounds):
+    low, high = bounds
+    return (obs < low) | (obs > high)
+
+
+def test_random_actions_stay_inside_the_observation_bounds(env, train, first_state):
+    """From resets, 200 steps of Gaussian (the initial policy's std 0.7) and of uniform actions:
+    no observation leaves the bounds (C MuJoCo, 28,000 steps with contacts: only 0.56% of the
+    touch readings did, from impacts that clip)."""
+    _, _, step = train
+    rng = np.random.default_rng(3)
+    obs = []
+    for sample in (lambda: rng.normal(0.0, 0.7, (N_ENVS, 9)), lambda: rng.uniform(-1.0, 1.0, (N_ENVS, 9))):
+        state = first_state
+        for _ in range(200):
+            state = step(_no_reset(state), jnp.asarray(sample(), jnp.float32))
+            obs.append(np.asarray(state.obs))
+    obs = np.concatenate(obs)
+    assert np.mean(_outside(obs, env.observation_bounds)) <= 1e-3
+    pinch = obs[:, OBS_SLICES["pinch_site_pos"]]
+    assert np.ptp(pinch, axis=0).max() > 0.1  # the hand did move around
 
 
 def test_reset_is_random_and_cubes_spawn_apart_in_the_bin(env, first_state):
@@ -277,7 +307,7 @@ def test_a_scripted_grasp_lifts_the_red_cube(env, train, first_state):
         a = np.concatenate([np.clip(dq / env._vmax[:6], -1, 1), np.full(3, fingers)])
         return jnp.asarray(np.tile(a, (N_ENVS, 1)), jnp.float32)
 
-    lifted = []
+    lifted, obs = [], []
     for target, fingers, steps in [(qpos[9:12], -1.0, 60),  # descend, fingers open
                                    (None, 1.0, 20),  # close where the hand is
                                    (np.array([above[0], above[1], half + 0.2]), 1.0, 60)]:  # raise
@@ -286,7 +316,10 @@ def test_a_scripted_grasp_lifts_the_red_cube(env, train, first_state):
             goal = np.asarray(state.pipeline_state.site_xpos[0, site]) if hold else target
             state = step(_no_reset(state), action(goal, fingers))
             lifted.append(np.asarray(state.metrics["lift_red"]))
+            obs.append(np.asarray(state.obs))
     lifted = np.array(lifted)
+    # A real grasp stays inside the observation bounds, its touch readings included.
+    assert not _outside(np.concatenate(obs), env.observation_bounds).any()
     assert not lifted[:80].any()  # not before the hand closes and rises
     assert lifted[-20:].all(), lifted[-20:]  # held 0.2 m up for the last second, in every env
     cubes = np.asarray(state.pipeline_state.qpos)

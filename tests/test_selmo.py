@@ -194,6 +194,79 @@ def test_curiosity_reward_by_hand():
     np.testing.assert_allclose(S.curiosity_reward(jnp.asarray(sq), 10.0, False), np.tanh(10 * sq.sum(-1)), rtol=1e-6)
     # On normalised states: bounds (0, 4) map 3 -> 0.5.
     np.testing.assert_allclose(S.normalize_obs(jnp.array([3.0, -9.0, 9.0]), jnp.zeros(3), jnp.full(3, 4.0)), [0.5, -1, 1])
+    # --reward-exclude: the mean runs over the kept dimensions only.
+    w = jnp.array([1.0, 0.0, 1.0])
+    np.testing.assert_allclose(S.curiosity_reward(jnp.asarray(sq), 10.0, True, w), np.tanh(10 * sq[:, [0, 2]].mean(-1)), rtol=1e-6)
+
+
+def test_curiosity_group_shares_sum_to_one_and_follow_a_planted_error():
+    slices = {"a": slice(0, 2), "b": slice(2, 5), "c": slice(5, 6)}
+    groups = jnp.asarray(S.group_matrix(slices, 6))
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0, 0.01, (4, 10, 6)).astype(np.float32)  # [B, T, D] squared errors
+    ones = jnp.ones(6)
+
+    def shares(sq, w=ones):
+        err, r_without = S.curiosity_group_stats(jnp.asarray(sq), groups, 10.0, True, w)
+        return np.asarray(err / err.sum()), np.asarray(r_without)
+
+    share, _ = shares(base)
+    np.testing.assert_allclose(share.sum(), 1.0, rtol=1e-6)
+    planted = base.copy()
+    planted[..., 2:5] += 0.5  # group b becomes unpredictable
+    share_b, r_without = shares(planted)
+    np.testing.assert_allclose(share_b.sum(), 1.0, rtol=1e-6)
+    assert share_b[1] > 0.95 and share_b[1] > share[1] + 0.4  # from about its 3 of 6 dimensions
+    # The reward without b is the reward of a and c alone; without a it still holds b's error.
+    np.testing.assert_allclose(r_without[1], np.mean(np.tanh(10 * planted[..., [0, 1, 5]].mean(-1))), rtol=1e-5)
+    np.testing.assert_allclose(r_without[0], np.mean(np.tanh(10 * planted[..., 2:].mean(-1))), rtol=1e-5)
+    assert r_without[1] < 0.2 < r_without[0]
+    # With b already left out of the reward, removing b again changes nothing.
+    w = jnp.asarray([1, 1, 0, 0, 0, 1], jnp.float32)
+    _, r_w = shares(planted, w)
+    np.testing.assert_allclose(r_w[1], np.mean(S.curiosity_reward(jnp.asarray(planted), 10.0, True, w)), rtol=1e-6)
+
+
+def _stddev_after_updates(args, steps, obs_dim=8, act_dim=4):
+    """Mean policy stddev after `steps` MPO updates (policy, duals, targets) against a fixed critic
+    Q(s, a) = -100 |a - 0.3|^2 that prefers one precise action."""
+    key = jax.random.PRNGKey(0)
+    policy = S.Policy(act_dim, init_scale=args.policy_init_scale, min_scale=args.policy_min_scale)
+    obs = jax.random.uniform(key, (64, obs_dim), minval=-1, maxval=1)
+    params = policy.init(key, obs[0])
+    duals = S.init_duals(args, act_dim)
+    clip = optax.clip_by_global_norm(args.grad_norm_clip)
+    policy_tx, dual_tx = optax.chain(clip, optax.adam(args.policy_lr)), optax.chain(clip, optax.adam(args.dual_lr))
+
+    def loss(p, d, target, k):
+        t_mean, t_std = policy.apply(target, obs)
+        o_mean, o_std = policy.apply(p, obs)
+        a = t_mean + t_std * jax.random.normal(k, (args.num_action_samples,) + t_mean.shape)
+        q = -100.0 * jnp.sum(jnp.square(a - 0.3), -1)
+        return S.mpo_loss(d, o_mean, o_std, t_mean, t_std, a, q, args)[0]
+
+    @jax.jit
+    def update(carry, k):
+        p, d, target, p_opt, d_opt, i = carry
+        g_p, g_d = jax.grad(loss, argnums=(0, 1))(p, d, target, k)
+        up, p_opt = policy_tx.update(g_p, p_opt, p)
+        ud, d_opt = dual_tx.update(g_d, d_opt, d)
+        p, d = optax.apply_updates(p, up), S.clip_duals(optax.apply_updates(d, ud))
+        target = optax.periodic_update(p, target, i + 1, args.target_update_period)
+        return (p, d, target, p_opt, d_opt, i + 1), None
+
+    carry = (params, duals, params, policy_tx.init(params), dual_tx.init(duals), jnp.zeros((), jnp.int32))
+    carry, _ = jax.lax.scan(update, carry, jax.random.split(key, steps))
+    return float(jnp.mean(policy.apply(carry[0], obs)[1]))
+
+
+def test_the_policy_stddev_adapts_within_a_few_hundred_updates():
+    """acme's stddev dual starts at softplus(1000) and moves ~dual_lr per step, so its KL bound
+    holds the stddev for ~1e5 steps; the defaults let it fall when the critic asks for precision."""
+    default, acme = S.Args(), S.Args(epsilon_stddev=1e-6, init_log_alpha_stddev=1000.0)
+    init = default.policy_init_scale
+    assert _stddev_after_updates(default, 300) < 0.95 * init  # measured 0.648 from 0.70
+    assert _stddev_after_updates(acme, 300) > 0.99 * init  # measured 0.699
 
 
 # ---------------------------------------------------------------------------------------------
@@ -280,6 +353,9 @@ def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
     assert float(jnp.sum(t["truncation"])) > 0 or float(jnp.sum(t["terminal"])) > 0
     for k in ("losses/model_loss", "losses/critic_loss", "mpo/temperature", "curiosity/reward_mean"):
         assert np.isfinite(float(m2[k]))
+    shares = [float(m2[f"curiosity_share/{g}"]) for g in env.obs_slices]  # per-group diagnostics
+    assert abs(sum(shares) - 1.0) < 1e-4 and min(shares) >= 0.0, shares
+    assert all(0.0 <= float(m2[f"curiosity_without/{g}"]) <= 1.0 for g in env.obs_slices)
 
     # One model step labels with the model BEFORE its update and pushes the batch into D_pi.
     step = jax.jit(learner.model_step)
@@ -455,6 +531,15 @@ def test_bad_input_is_one_clear_line(tmp_path):
         S.main(["--env", "op4", "--run-root", str(tmp_path)])
     with pytest.raises(SystemExit, match="no config.json"):
         S.main(["--resume", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--env-config 'wide' is not KEY=VALUE"):
+        S.main(["--env-config", "wide", "--run-root", str(tmp_path)])
+    with pytest.raises(SystemExit, match=r"unknown override\(s\) \['bogus'\]"):
+        S.main(["--env-config", "bogus=1", "--run-root", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--reward-exclude touch: not an observation group of op3; groups: joints_pos"):
+        S.main(["--reward-exclude", "touch", "--run-root", str(tmp_path)])
+    assert os.listdir(tmp_path) == []  # every refusal came before a run directory was made
+    assert S.parse_env_config(["wide_observation_bounds=true", "sim_dt=0.005", "name=x"]) == dict(
+        wide_observation_bounds=True, sim_dt=0.005, name="x")
     assert S.learner_steps(S.Args()) == (512, 512)  # default ratio: 1024 envs * 32 / 64
 
 

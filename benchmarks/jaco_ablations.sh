@@ -1,0 +1,105 @@
+#!/usr/bin/env bash
+# JACO ablations of the lifting that curiosity should find (RESULTS.md, section 2): several
+# selmo_mjx.py runs side by side on one GPU, one process each, every one to EPISODES episodes.
+#
+#   bash benchmarks/jaco_ablations.sh start CONFIG...   launch the runs in the background
+#   bash benchmarks/jaco_ablations.sh wait SECONDS      print their status every minute until all end
+#   bash benchmarks/jaco_ablations.sh status            one line per run (benchmarks/ablation_summary.py)
+#   bash benchmarks/jaco_ablations.sh pack DIR          scalars, timelines, configs and logs into DIR/ablations.tgz
+#
+# CONFIGs, each one change against today's defaults or the earlier ones:
+#   before    the earlier defaults: wide observation bounds, acme's stddev dual (1e-6, softplus(1000))
+#   bounds    only the reach bounds (acme's stddev dual)
+#   stddev    only the stddev dual that can move (wide bounds)
+#   all       today's defaults: reach bounds and the stddev dual
+#   no_touch  all, with the fingertip touch readings left out of the curiosity reward
+#   ratio2    all, with 2 policy steps per model step (each D_pi label drawn about twice as often)
+#
+# Environment: ROOT (run directories and logs, default runs/ablations), EPISODES (default 35000,
+# past the paper's lifting window of 20K-35K), STOP_S (each run also stops after this many seconds,
+# default 0 = no limit), EXTRA_ARGS (more selmo_mjx.py flags for every run), PYTHON (default python).
+# Runs share the card: memory is allocated on demand, not preallocated per process.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+ROOT=${ROOT:-runs/ablations}
+EPISODES=${EPISODES:-35000}
+STOP_S=${STOP_S:-0}
+EXTRA_ARGS=${EXTRA_ARGS:-}
+PYTHON=${PYTHON:-python}
+
+flags_for() {
+  case $1 in
+    before) echo "--env-config wide_observation_bounds=true --epsilon-stddev 1e-6 --init-log-alpha-stddev 1000" ;;
+    bounds) echo "--epsilon-stddev 1e-6 --init-log-alpha-stddev 1000" ;;
+    stddev) echo "--env-config wide_observation_bounds=true" ;;
+    all) echo "" ;;
+    no_touch) echo "--reward-exclude fingertip_sensors" ;;
+    ratio2) echo "--policy-steps-ratio 2" ;;
+    *) echo "jaco_ablations.sh: unknown config '$1' (before bounds stddev all no_touch ratio2)" >&2; return 2 ;;
+  esac
+}
+
+usage() {
+  echo "usage: bash benchmarks/jaco_ablations.sh start CONFIG... | wait SECONDS | status | pack DIR" >&2
+  exit 2
+}
+
+runs() { ls -d "$ROOT"/jaco__abl_*__* 2>/dev/null || true; }
+
+status() {
+  local r
+  r=$(runs)
+  [ -n "$r" ] || { echo "no runs under $ROOT"; return 0; }
+  # shellcheck disable=SC2086
+  $PYTHON benchmarks/ablation_summary.py $r --json "$ROOT/summary.json" || true
+  for log in "$ROOT"/*.log; do
+    echo "$(basename "$log"): $(tr '\r' '\n' < "$log" | grep -v '^\s*$' | tail -1 | cut -c1-200)"
+  done
+}
+
+running() {
+  local pid n=0
+  for pid in $(cat "$ROOT"/*.pid 2>/dev/null); do kill -0 "$pid" 2>/dev/null && n=$((n + 1)); done
+  echo $n
+}
+
+case ${1:-} in
+  start)
+    shift
+    [ $# -gt 0 ] || usage
+    for c in "$@"; do flags_for "$c" > /dev/null || exit 2; done
+    mkdir -p "$ROOT"
+    for c in "$@"; do
+      flags=$(flags_for "$c")
+      cmd="$PYTHON selmo_mjx.py --env jaco --exp-name abl_$c --run-root $ROOT --total-episodes $EPISODES \
+--stop-after-s $STOP_S --checkpoint-every 0 --eval-every-snapshots 5 $flags $EXTRA_ARGS"
+      echo "$c: $cmd" | tee "$ROOT/$c.cmd"
+      # setsid: the run outlives the shell that started it; memory on demand for processes sharing the card.
+      XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 setsid $cmd > "$ROOT/$c.log" 2>&1 < /dev/null &
+      echo $! > "$ROOT/$c.pid"
+      sleep 2  # distinct run-directory timestamps
+    done
+    ;;
+  wait)
+    [ $# -eq 2 ] || usage
+    end=$((SECONDS + $2))
+    while [ "$(running)" -gt 0 ] && [ $SECONDS -lt $end ]; do
+      sleep $((end - SECONDS < 60 ? end - SECONDS : 60))
+      echo "--- $(date +%T), $(running) running"
+      status
+    done
+    ;;
+  status) status ;;
+  pack)
+    [ $# -eq 2 ] || usage
+    status > /dev/null
+    mkdir -p "$2"
+    files=$(cd "$ROOT" && ls -d ./*.log ./*.cmd summary.json jaco__abl_*__*/events.* jaco__abl_*__*/config.json \
+      jaco__abl_*__*/timeline.* jaco__abl_*__*/bank/manifest.json 2>/dev/null || true)
+    # shellcheck disable=SC2086
+    tar -czf "$2/ablations.tgz" -C "$ROOT" $files
+    ls -la "$2/ablations.tgz"
+    ;;
+  *) usage ;;
+esac
