@@ -24,7 +24,14 @@ LIFT = 5.0  # the issue's bar: smoothed lift_red of the snapshots >= 5 (steps wi
 
 def summarise(run_dir: str) -> dict:
     s = read_scalars(run_dir)
-    last = lambda tag, n=20: float(np.mean(s[tag]["values"][-n:])) if tag in s else float("nan")  # noqa: E731
+
+    def last(tag, n=20):  # mean over the last n iterations that ran updates (the others log 0)
+        if tag not in s:
+            return float("nan")
+        gate = s["perf/policy_updates" if tag.startswith("mpo/") else "perf/model_updates"]["values"]
+        v = [x for x, g in zip(s[tag]["values"], gate) if g > 0][-n:]
+        return float(np.mean(v)) if v else float("nan")
+
     out = {"run": os.path.basename(os.path.normpath(run_dir))}
     if "charts/episodes" not in s:
         return {**out, "iterations": 0}
