@@ -110,6 +110,53 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
+# Offscreen rendering
+# ---------------------------------------------------------------------------------------------
+# What each MUJOCO_GL backend loads, and how a user gets it (the library is what a fresh machine lacks).
+_GL_NEEDS = {
+    "osmesa": "libOSMesa (Debian/Ubuntu: apt-get install libosmesa6)",
+    "egl": "libEGL and a GL driver (Debian/Ubuntu: apt-get install libegl1; NVIDIA: the driver's libEGL_nvidia)",
+    "glfw": "a display and libglfw (on a headless machine set MUJOCO_GL=osmesa or MUJOCO_GL=egl)",
+}
+
+
+@functools.lru_cache(maxsize=None)
+def offscreen_gl_problem(backend: str | None = None) -> str | None:
+    """None if MuJoCo can open a GL context with `backend` (default: $MUJOCO_GL, else glfw), else
+    one line naming the missing library and how to install it.
+
+    The context is made in a child process: a missing library fails there without the noise of a
+    half-built context's destructor, and a broken driver cannot take this process down with it.
+    """
+    import subprocess
+    import sys
+
+    backend = (backend or os.environ.get("MUJOCO_GL") or "glfw").lower()
+    code = ("import os, sys\ntry:\n    import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()\n"
+            "except Exception as e:\n    print(f'{type(e).__name__}: {e}', flush=True); os._exit(1)")
+    env = {**os.environ, "MUJOCO_GL": backend}
+    try:
+        r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    except subprocess.TimeoutExpired:
+        r = None
+    if r is not None and r.returncode == 0:
+        return None
+    lines = [] if r is None else [ln.strip() for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+    # "NullFunctionError: Attempt to call an undefined function OSMesaCreateContextExt: the library ..."
+    why = ": ".join(lines[0].split(": ")[:2])[:160] if lines else (
+        "timed out after 120 s" if r is None else f"exit status {r.returncode}")
+    needs = _GL_NEEDS.get(backend, f"a GL library for MUJOCO_GL={backend}")
+    return f"offscreen rendering is unavailable: MUJOCO_GL={backend} needs {needs} ({why})"
+
+
+def require_offscreen_gl() -> None:
+    """Fail before training, not after it, when the renderer that --capture-video needs is missing."""
+    problem = offscreen_gl_problem()
+    if problem:
+        raise ValueError(f"--capture-video: {problem}")
+
+
+# ---------------------------------------------------------------------------------------------
 # Evaluation
 # ---------------------------------------------------------------------------------------------
 def take_snapshot(stacked_params: Any, index: int) -> Any:

@@ -1501,6 +1501,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     try:
         if args.capture_video:
             common.require_video_writer()
+            common.require_offscreen_gl()
         if args.evaluate is not None:
             validate_args(args)
             evaluate_run(args.evaluate, args)

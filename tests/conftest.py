@@ -3,6 +3,8 @@
 import os
 import sys
 
+import pytest
+
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -26,3 +28,18 @@ SLOWEST_FIRST = ("test_selmo.py", "test_sacx.py", "test_rhpo.py")
 def pytest_collection_modifyitems(items):
     rank = lambda item: SLOWEST_FIRST.index(item.path.name) if item.path.name in SLOWEST_FIRST else len(SLOWEST_FIRST)  # noqa: E731
     items.sort(key=rank)  # stable: each file keeps its own order
+
+
+@pytest.fixture(scope="session")
+def offscreen_gl():
+    """Asked for by the tests that render. Where MuJoCo cannot open an offscreen GL context (a
+    fresh machine without OSMesa) they skip with the one line that names the missing library and
+    how to install it. `.ci/run` installs it and sets SELMO_REQUIRE_GL=1, so there they fail instead
+    of skipping unseen."""
+    import common
+
+    problem = common.offscreen_gl_problem()
+    if problem and os.environ.get("SELMO_REQUIRE_GL") == "1":
+        pytest.fail(f"SELMO_REQUIRE_GL=1 but {problem}", pytrace=False)
+    if problem:
+        pytest.skip(problem)

@@ -185,7 +185,7 @@ def test_op3_masking_matches_a_recorded_rollout(op3, bank, full):
 
 
 @pytest.fixture(scope="module")
-def frames(op3, bank):
+def frames(op3, bank, offscreen_gl):
     return common.rollout_frames(
         op3, linear_policy, common.take_snapshot(bank, 1), jax.random.fold_in(KEY, 0), height=48, width=64, until_done=False
     )
@@ -208,7 +208,17 @@ def test_video_decodes_to_frame_count(op3, bank, frames, full, tmp_path):
     assert len(short) == full["lengths"][1, 0] + 1
 
 
-def test_montage_and_gif(frames, tmp_path):
+def test_offscreen_gl_problem_is_one_line_that_says_what_to_install():
+    line = common.offscreen_gl_problem("no_such_gl")
+    assert line.startswith("offscreen rendering is unavailable: MUJOCO_GL=no_such_gl") and "\n" not in line
+    assert "invalid value for environment variable MUJOCO_GL" in line  # the child's own error
+    osmesa = common.offscreen_gl_problem("osmesa")  # None where OSMesa is installed (CI)
+    assert osmesa is None or ("libOSMesa" in osmesa and "apt-get install libosmesa6" in osmesa and "\n" not in osmesa)
+
+
+def test_montage_and_gif(tmp_path):
+    # Made-up frames: tiling and writing need no renderer, so this runs where OSMesa is missing too.
+    frames = [np.random.default_rng(i).integers(0, 256, (48, 64, 3), dtype=np.uint8) for i in range(9)]
     tiles = common.montage([frames, frames[:3]], ["episode 100", "episode 200"])
     assert len(tiles) == len(frames) and tiles[0].shape == (48, 128, 3)
     np.testing.assert_array_equal(tiles[-1][30:, 64:], frames[2][30:])  # the short one holds its last frame

@@ -318,7 +318,7 @@ def test_no_early_termination_and_fresh_auto_reset(env, train, first_state):
     assert step._cache_size() == 1 and reset._cache_size() == 1
 
 
-def test_render_frame(env, first_state):
+def test_render_frame(env, first_state, offscreen_gl):
     frame = env.render(_index(first_state.pipeline_state, 0), height=48, width=64, camera="front")[0]
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8
     assert frame.std() > 5.0, "the frame is blank"

@@ -203,7 +203,7 @@ def test_batched_training_env_and_fresh_auto_reset():
     assert step._cache_size() == 1
 
 
-def test_render_frame(env, jitted):
+def test_render_frame(env, jitted, offscreen_gl):
     reset, _, _ = jitted
     frame = env.render(reset(jax.random.PRNGKey(0)).pipeline_state, height=48, width=64, camera="track")[0]
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8

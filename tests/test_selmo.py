@@ -313,13 +313,21 @@ def _final_state(run_dir, learner):
     return S.restore_checkpoint(run_dir, learner.init(jax.random.PRNGKey(0)))
 
 
-def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, tmp_path):
-    args, env, learner = tiny
+@pytest.fixture(scope="module")
+def runs(tiny, tmp_path_factory):
+    """(full, part): 4 iterations uninterrupted, and 2 then resumed to 4 (the tests below read them)."""
+    tmp_path = tmp_path_factory.mktemp("runs")
     # The full run also evaluates every 2nd snapshot during training (one compiled evaluator).
     full = S.train(tiny_args(tmp_path, exp_name="full", max_iterations=4, eval_every_snapshots=2), progress=False)
     part = S.train(tiny_args(tmp_path, exp_name="part", max_iterations=2), progress=False)
     assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == ["2"]
     S.train(S.Args(resume=part, max_iterations=4), progress=False)
+    return full, part
+
+
+def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
+    args, env, learner = tiny
+    full, part = runs
 
     # Smoke: checkpoint, TensorBoard scalars, a bank whose snapshots run under vmap.
     tags = set(common.read_scalars(full))
@@ -346,11 +354,8 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, tmp_path):
     for a, b in zip(jax.tree.leaves(bank_part.params), jax.tree.leaves(bank.params)):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
 
-    # --evaluate: every snapshot on every task into timeline.csv/png; a video of one snapshot.
-    import imageio.v3 as iio
-
-    S.main(["--evaluate", full, "--eval-rollouts", "2", "--eval-snapshot-chunk", "1", "--capture-video",
-            "--video-at-episodes", "0"])
+    # --evaluate: every snapshot on every task into timeline.csv/png.
+    S.main(["--evaluate", full, "--eval-rollouts", "2", "--eval-snapshot-chunk", "1"])
     episodes, results = common.read_timeline_csv(os.path.join(full, common.TIMELINE_CSV))
     np.testing.assert_array_equal(episodes, bank.episodes)
     second = jax.tree.map(lambda x: x[1:2], bank.params)  # snapshot 1 alone, same protocol
@@ -360,9 +365,6 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, tmp_path):
         np.testing.assert_allclose(results[f"{t}_mean"][1], alone[f"{t}_mean"][0], rtol=1e-5, atol=1e-6)
     assert np.all((results["length_mean"] >= 1) & (results["length_mean"] <= args.episode_length))
     assert os.path.getsize(os.path.join(full, common.TIMELINE_PNG)) > 0
-    video = os.path.join(full, "videos", "snapshot_0000_episode_0.mp4")
-    frames = iio.imread(video)
-    assert frames.ndim == 4 and 2 <= frames.shape[0] <= args.episode_length + 1
 
     # A damaged checkpoint is refused with one clear line (and through the CLI as SystemExit).
     data_files = sorted(glob.glob(os.path.join(part, "checkpoints", "4", "state", "**", "d", "*"), recursive=True),
@@ -373,6 +375,17 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, tmp_path):
         _final_state(part, learner)
     with pytest.raises(SystemExit, match="damaged"):
         S.main(["--resume", part])
+
+
+def test_evaluate_films_a_snapshot(tiny, runs, offscreen_gl):
+    import imageio.v3 as iio
+
+    args, _, _ = tiny
+    full, _ = runs
+    S.main(["--evaluate", full, "--eval-rollouts", "2", "--eval-snapshot-chunk", "1", "--capture-video",
+            "--video-at-episodes", "0"])
+    frames = iio.imread(os.path.join(full, "videos", "snapshot_0000_episode_0.mp4"))
+    assert frames.ndim == 4 and 2 <= frames.shape[0] <= args.episode_length + 1
 
 
 # ---------------------------------------------------------------------------------------------
@@ -463,6 +476,13 @@ def test_capture_video_without_the_mp4_writer_fails_before_training(tmp_path, mo
     with pytest.raises(SystemExit, match="--capture-video needs the imageio-ffmpeg package"):
         S.main(["--capture-video", "--run-root", str(tmp_path)])
     assert os.listdir(tmp_path) == []  # refused before a run directory was made
+
+
+def test_capture_video_without_offscreen_gl_fails_before_training(tmp_path, monkeypatch):
+    monkeypatch.setattr(common, "offscreen_gl_problem", lambda backend=None: "offscreen rendering is unavailable: X")
+    with pytest.raises(SystemExit, match="--capture-video: offscreen rendering is unavailable"):
+        S.main(["--capture-video", "--run-root", str(tmp_path)])
+    assert os.listdir(tmp_path) == []
 
 
 def test_jaco_smoke_run_with_interleaved_learner_steps(tmp_path):
