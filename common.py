@@ -110,6 +110,29 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
+# Command-line runs
+# ---------------------------------------------------------------------------------------------
+def check_flags(args: Any, positive: Sequence[str] = (), non_negative: Sequence[str] = (),
+                unit_interval: Sequence[str] = ()) -> None:
+    """A one-line ValueError naming the first flag of `args` outside its range."""
+    for names, ok, what in ((positive, lambda v: v > 0, "be positive"), (non_negative, lambda v: v >= 0, "be >= 0"),
+                            (unit_interval, lambda v: 0 <= v <= 1, "lie in [0, 1]")):
+        for name in names:
+            if not ok(getattr(args, name)):
+                raise ValueError(f"--{name.replace('_', '-')} must {what}, got {getattr(args, name)}")
+
+
+def check_seeds_and_replay(args: Any) -> None:
+    """The checks rhpo_mjx and sacx_mjx share (their Args name these fields alike)."""
+    if args.batch_size > args.replay_size or args.num_envs > args.replay_size:
+        raise ValueError(f"--batch-size {args.batch_size} and --num-envs {args.num_envs} must not exceed "
+                         f"--replay-size {args.replay_size}")
+    if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
+        raise ValueError("--track logs one W&B run per process: use --num-seeds 1 with --track "
+                         "(TensorBoard gets every seed's logs either way)")
+
+
+# ---------------------------------------------------------------------------------------------
 # Offscreen rendering
 # ---------------------------------------------------------------------------------------------
 # What each MUJOCO_GL backend loads, and how a user gets it (the library is what a fresh machine lacks).

@@ -237,26 +237,14 @@ _NOT_COMPUTATION = set(RUN_LENGTH_FLAGS) | {"exp_name", "seed", "run_root", "res
 
 def validate_args(args: Args) -> None:
     """One-line ValueError for settings that cannot run."""
-    for name in ["num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "max_samples_per_traj",
-                 "num_action_samples", "target_update_period", "eval_every", "eval_rollouts"]:
-        if getattr(args, name) <= 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ["samples_per_insert", "policy_lr", "critic_lr", "dual_lr", "epsilon", "epsilon_mean",
-                 "epsilon_stddev", "epsilon_categorical", "policy_init_scale"]:
-        if not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    common.check_flags(args, positive=[
+        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "max_samples_per_traj",
+        "num_action_samples", "target_update_period", "eval_every", "eval_rollouts", "samples_per_insert", "policy_lr",
+        "critic_lr", "dual_lr", "epsilon", "epsilon_mean", "epsilon_stddev", "epsilon_categorical", "policy_init_scale"],
+        non_negative=["checkpoint_every"], unit_interval=["discount", "retrace_lambda"])
+    common.check_seeds_and_replay(args)
     if args.phase != "none" and args.num_skills <= 0:
         raise ValueError(f"--num-skills must be positive with --phase {args.phase}, got {args.num_skills}")
-    if not 0.0 <= args.discount <= 1.0 or not 0.0 <= args.retrace_lambda <= 1.0:
-        raise ValueError("--discount and --retrace-lambda must lie in [0, 1]")
-    if args.batch_size > args.replay_size or args.num_envs > args.replay_size:
-        raise ValueError(f"--batch-size {args.batch_size} and --num-envs {args.num_envs} must not exceed "
-                         f"--replay-size {args.replay_size}")
-    if args.checkpoint_every < 0:
-        raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
-    if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
-        raise ValueError("--track logs one W&B run per process: use --num-seeds 1 with --track "
-                         "(TensorBoard gets every seed's logs either way)")
     for phase in ("early", "mid", "late"):
         lo, hi = getattr(args, phase)
         if not 0 <= lo < hi:

@@ -517,6 +517,18 @@ def make_spec(args: Args, env) -> Spec:
     return Spec(env.observation_size, env.action_size, intentions, env.episode_length)
 
 
+def validate_args(args: Args) -> None:
+    """One-line ValueError for settings that cannot run (before anything is built or written)."""
+    common.check_flags(args, positive=[
+        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "schedule_period",
+        "samples_per_insert", "target_update_period", "num_action_samples", "epsilon", "epsilon_mean",
+        "epsilon_stddev", "policy_lr", "critic_lr", "dual_lr", "sacq_lr", "sacq_temperature", "init_scale",
+        "eval_every", "eval_episodes"],
+        non_negative=["episode_length", "learner_steps", "learning_starts", "checkpoint_every", "min_scale"],
+        unit_interval=["discount", "retrace_lambda", "sacq_epsilon"])
+    common.check_seeds_and_replay(args)
+
+
 def learner_steps_per_iteration(args: Args) -> int:
     if args.learner_steps > 0:
         return args.learner_steps
@@ -732,15 +744,9 @@ def train(args: Args) -> str:
         run_dirs = [os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{args.seed + i}__{stamp}")
                     for i in range(args.num_seeds)]
         meta = None
-    if args.traj_len < 1 or args.schedule_period < 1 or args.num_envs > args.replay_size:
-        raise ValueError("need traj_len >= 1, schedule_period >= 1 and num_envs <= replay_size")
-    if args.checkpoint_every < 0:
-        raise ValueError(f"--checkpoint-every must be >= 0 (0: only at the end), got {args.checkpoint_every}")
-    if args.num_seeds < 1:
-        raise ValueError(f"--num-seeds must be positive, got {args.num_seeds}")
-    if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
-        raise ValueError("--track logs one W&B run per process: use --num-seeds 1 with --track "
-                         "(TensorBoard gets every seed's logs either way)")
+    validate_args(args)
+    fns = build(graph_key(args))  # unknown env or task -> ValueError, before a run directory is made
+    spec, k = fns["spec"], fns["learner_steps"]
     if not args.resume:  # only once the flags are known to be good
         for run_dir in run_dirs:
             if os.path.exists(run_dir):
@@ -749,9 +755,6 @@ def train(args: Args) -> str:
             os.makedirs(run_dir)
     # Each seed as a run of its own: the config its directory records (and a resume of it reads).
     seed_args = [dataclasses.replace(args, seed=args.seed + i, num_seeds=1) for i in range(args.num_seeds)]
-
-    fns = build(graph_key(args))
-    spec, k = fns["spec"], fns["learner_steps"]
     steps_per_iter = args.num_envs * args.traj_len  # per seed
     total_iters = math.ceil(args.total_env_steps / steps_per_iter)
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])

@@ -243,10 +243,17 @@ def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full
         sx.main(["--resume", resumed])
 
 
-def test_negative_checkpoint_period_is_refused_before_a_run_dir_is_made(tmp_path):
-    with pytest.raises(SystemExit, match=r"--checkpoint-every must be >= 0 \(0: only at the end\), got -1"):
-        sx.main(["--checkpoint-every", "-1", "--run-root", str(tmp_path)])
-    assert os.listdir(tmp_path) == []
+def test_bad_input_is_one_line_before_a_run_dir_is_made(tmp_path):
+    for argv, match in [(["--checkpoint-every", "-1"], r"--checkpoint-every must be >= 0, got -1"),
+                        (["--num-envs", "0"], "--num-envs must be positive, got 0"),
+                        (["--batch-size", "0"], "--batch-size must be positive, got 0"),
+                        (["--task", "nonexistent_task"], r"unknown task\(s\) \['nonexistent_task'\] for env 'jaco'"),
+                        (["--aux", "bogus"], r"unknown task\(s\) \['bogus'\]"),
+                        (["--env", "foo"], "unknown env 'foo'")]:
+        with pytest.raises(SystemExit, match=match) as e:
+            sx.main([*argv, "--run-root", str(tmp_path)])
+        assert str(e.value).startswith("sacx_mjx.py: error: ") and "\n" not in str(e.value)
+        assert os.listdir(tmp_path) == [], argv
 
 
 def test_bad_seed_counts_refused_before_a_run_dir_is_made(tmp_path):

@@ -468,6 +468,7 @@ def test_bad_input_is_one_clear_line(tmp_path):
         S.main(["--env", "op4", "--run-root", str(tmp_path)])
     with pytest.raises(SystemExit, match="no config.json"):
         S.main(["--resume", str(tmp_path)])
+    assert os.listdir(tmp_path) == []  # no refused command left a run directory behind
     assert S.learner_steps(S.Args()) == (512, 512)  # default ratio: 1024 envs * 32 / 64
 
 
