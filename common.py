@@ -132,6 +132,18 @@ def check_seeds_and_replay(args: Any) -> None:
                          "(TensorBoard gets every seed's logs either way)")
 
 
+CHECKPOINT_EVERY_S = 600.0
+"""Default of every script's --checkpoint-every-s: a crash loses at most ~10 minutes (or one
+iteration, where an iteration is longer), whatever the machine's speed."""
+
+
+def checkpoint_due(iteration: int, every_iterations: int, seconds_since_last: float, every_seconds: float) -> bool:
+    """Whether to checkpoint after `iteration`: every `every_iterations` iterations, and also once
+    `every_seconds` of wall time have passed since the last checkpoint (0 turns either off)."""
+    return bool((every_iterations and iteration % every_iterations == 0)
+                or (every_seconds and seconds_since_last >= every_seconds))
+
+
 # ---------------------------------------------------------------------------------------------
 # Offscreen rendering
 # ---------------------------------------------------------------------------------------------

@@ -106,7 +106,8 @@ class Args:
     """W&B entity (team)."""
     resume: Optional[str] = None
     """Run directory to continue exactly from its latest checkpoint. Its saved config is used;
-    only total_env_steps, checkpoint_every and track from this command line override it."""
+    only total_env_steps, checkpoint_every, checkpoint_every_s and track from this command line
+    override it."""
 
     # -- skills --
     bank: Optional[str] = None
@@ -225,9 +226,13 @@ class Args:
     action), or the mixture mean sum_c w_c mu_c (blends skills into actions none of them takes)."""
     checkpoint_every: int = 25
     """Iterations between full-state checkpoints (0: only at the end)."""
+    checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
+    """Also checkpoint after the first iteration that ends this many seconds after the last
+    checkpoint (or the start), so that a crash loses minutes on a slow machine too; 0: by
+    iterations only."""
 
 
-RUN_LENGTH_FLAGS = ("total_env_steps", "checkpoint_every", "track")
+RUN_LENGTH_FLAGS = ("total_env_steps", "checkpoint_every", "checkpoint_every_s", "track")
 # Fields that change nothing a jitted function computes (run bookkeeping, skill choice).
 _NOT_COMPUTATION = set(RUN_LENGTH_FLAGS) | {"exp_name", "seed", "run_root", "resume", "wandb_project_name",
                                              "wandb_entity", "bank", "phase", "early", "mid", "late",
@@ -241,7 +246,7 @@ def validate_args(args: Args) -> None:
         "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "max_samples_per_traj",
         "num_action_samples", "target_update_period", "eval_every", "eval_rollouts", "samples_per_insert", "policy_lr",
         "critic_lr", "dual_lr", "epsilon", "epsilon_mean", "epsilon_stddev", "epsilon_categorical", "policy_init_scale"],
-        non_negative=["checkpoint_every"], unit_interval=["discount", "retrace_lambda"])
+        non_negative=["checkpoint_every", "checkpoint_every_s"], unit_interval=["discount", "retrace_lambda"])
     common.check_seeds_and_replay(args)
     if args.phase != "none" and args.num_skills <= 0:
         raise ValueError(f"--num-skills must be positive with --phase {args.phase}, got {args.num_skills}")
@@ -1011,10 +1016,13 @@ def train(args: Args, progress: bool = True) -> str:
             w.add_scalar(f"eval/{args.task}_return_std", row["eval_return_std"], host["env_steps"])
         return float(np.mean(res[f"{args.task}_mean"]))
 
+    last_save = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
+
     def save(it):
         for i, run_dir in enumerate(run_dirs):
             meta = dict(host, episodes=host["episodes"][i], rows=host["rows"][i])
             save_checkpoint(run_dir, it, seed_state(ts, i, args.num_envs), meta)
+        last_save[0] = time.time()
 
     start_iteration = host["iteration"]
     bar = tqdm(total=total_iters * steps_per_iter * args.num_seeds,
@@ -1043,7 +1051,8 @@ def train(args: Args, progress: bool = True) -> str:
                 w.add_scalar("perf/iteration_s", dt, x)
             if it == 1 or it % args.eval_every == 0 or it == total_iters:
                 last_return = evaluate(ts)
-            if args.checkpoint_every and it % args.checkpoint_every == 0 and it < total_iters:
+            if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_save[0], args.checkpoint_every_s) \
+                    and it < total_iters:
                 save(it)
             bar.update(steps_per_iter * args.num_seeds)
             bar.set_postfix(sps=f"{steps_per_iter * args.num_seeds / dt:.0f}", ups=f"{updates / dt:.1f}",

@@ -94,7 +94,7 @@ class Args:
     """W&B entity (team)."""
     resume: Optional[str] = None
     """A run directory to continue exactly from its checkpoint; its saved config is used, except
-    total_env_steps, track and resume, which come from this command line."""
+    total_env_steps, checkpoint_every_s, track and resume, which come from this command line."""
     # -- environment and intentions --------------------------------------------------------------
     env: str = "jaco"
     """Env name for envs.make."""
@@ -191,6 +191,10 @@ class Args:
     """Rollouts per evaluation, policy mean, full episodes."""
     checkpoint_every: int = 100
     """Iterations between checkpoints (full state incl. replay; 0: only at the end)."""
+    checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
+    """Also checkpoint after the first iteration that ends this many seconds after the last
+    checkpoint (or the start), so that a crash loses minutes on a slow machine too; 0: by
+    iterations only."""
 
 
 # ================================================================================================
@@ -524,7 +528,8 @@ def validate_args(args: Args) -> None:
         "samples_per_insert", "target_update_period", "num_action_samples", "epsilon", "epsilon_mean",
         "epsilon_stddev", "policy_lr", "critic_lr", "dual_lr", "sacq_lr", "sacq_temperature", "init_scale",
         "eval_every", "eval_episodes"],
-        non_negative=["episode_length", "learner_steps", "learning_starts", "checkpoint_every", "min_scale"],
+        non_negative=["episode_length", "learner_steps", "learning_starts", "checkpoint_every", "checkpoint_every_s",
+                      "min_scale"],
         unit_interval=["discount", "retrace_lambda", "sacq_epsilon"])
     common.check_seeds_and_replay(args)
 
@@ -670,6 +675,7 @@ def graph_key(args: Args) -> Args:
         total_env_steps=d.total_env_steps,
         eval_every=d.eval_every,
         checkpoint_every=d.checkpoint_every,
+        checkpoint_every_s=d.checkpoint_every_s,
     )
 
 
@@ -737,7 +743,8 @@ def train(args: Args) -> str:
 
     if args.resume:
         meta = load_meta(args.resume)
-        args = dataclasses.replace(args_from_config(meta["args"]), total_env_steps=args.total_env_steps, track=args.track, resume=args.resume)
+        args = dataclasses.replace(args_from_config(meta["args"]), total_env_steps=args.total_env_steps,
+                                   checkpoint_every_s=args.checkpoint_every_s, track=args.track, resume=args.resume)
         run_dirs = [args.resume]
     else:
         stamp = int(time.time())
@@ -783,6 +790,8 @@ def train(args: Args) -> str:
             w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
                 f"|{k_}|{v}|" for k_, v in dataclasses.asdict(a).items()) + together)
 
+    last_save = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
+
     def checkpoint():
         for i, (run_dir, a) in enumerate(zip(run_dirs, seed_args)):
             save_checkpoint(
@@ -800,6 +809,7 @@ def train(args: Args) -> str:
                     "intentions": list(spec.intentions),
                 },
             )
+        last_save[0] = time.time()
 
     for run_dir in run_dirs:
         print(f"run {run_dir}: intentions {spec.intentions}", file=sys.stderr)
@@ -849,7 +859,8 @@ def train(args: Args) -> str:
                 common.write_learning_curve_csv(os.path.join(run_dir, common.LEARNING_CURVE_CSV), rows[i])
                 w.add_scalar(f"eval/{args.task}_return_std", row["eval_return_std"], env_steps)
             last_eval = env_steps
-        if (args.checkpoint_every and it % args.checkpoint_every == 0) or it == total_iters:
+        if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_save[0], args.checkpoint_every_s) \
+                or it == total_iters:
             checkpoint()
     bar.close()
     for w in writers:

@@ -90,8 +90,8 @@ class Args:
     """Folder that holds run directories `{env}__{exp_name}__{seed}__{time}`."""
     resume: Optional[str] = None
     """Run directory to continue exactly from its latest checkpoint. The run's saved config is
-    used; only run-length flags given here (total_episodes, max_iterations, checkpoint_every,
-    track) override it."""
+    used; only run-length flags given here (total_episodes, max_iterations, stop_after_s,
+    checkpoint_every, checkpoint_every_s, track) override it."""
 
     # -- run length --
     total_episodes: int = 100_000
@@ -203,6 +203,10 @@ class Args:
     checkpoint_every: int = 50
     """Iterations between full-state checkpoints (0: only at the end). A paper-size checkpoint
     holds both replays (~2.5 GB for OP3); the two newest are kept."""
+    checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
+    """Also checkpoint after the first iteration that ends this many seconds after the last
+    checkpoint (or the start), so that a crash loses minutes on a slow machine too (50 iterations
+    are ~70 s on a GPU, ~12 h on 2 CPU cores); 0: by iterations only."""
 
     # -- emergence timelines and videos (paper Figs 3, 4) --
     evaluate: Optional[str] = None
@@ -229,7 +233,7 @@ class Args:
 
 
 # Flags of `Args` a resumed run may change without changing the computation.
-RUN_LENGTH_FLAGS = ("total_episodes", "max_iterations", "stop_after_s", "checkpoint_every", "track")
+RUN_LENGTH_FLAGS = ("total_episodes", "max_iterations", "stop_after_s", "checkpoint_every", "checkpoint_every_s", "track")
 # Flags that change what is evaluated or filmed, never the training computation.
 EVAL_FLAGS = ("evaluate", "evaluate_at_end", "eval_rollouts", "eval_snapshot_chunk", "eval_every_snapshots",
               "capture_video", "video_at_episodes", "video_best_on")
@@ -245,7 +249,8 @@ def validate_args(args: Args) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.eval_rollouts <= 0:
         raise ValueError(f"--eval-rollouts must be positive, got {args.eval_rollouts}")
-    for name in ["max_iterations", "checkpoint_every", "stop_after_s", "eval_snapshot_chunk", "eval_every_snapshots"]:
+    for name in ["max_iterations", "checkpoint_every", "checkpoint_every_s", "stop_after_s", "eval_snapshot_chunk",
+                 "eval_every_snapshots"]:
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     for name in ["samples_per_insert", "model_lr", "policy_lr", "critic_lr", "dual_lr", "eta_r",
@@ -1425,8 +1430,11 @@ def train(args: Args, progress: bool = True) -> str:
                 writer.add_scalar(f"timeline/{t}_return", float(res[f"{t}_mean"][0]), host["episodes"])
             writer.add_scalar("timeline/episode_length", float(res["length_mean"][0]), host["episodes"])
 
+    last_checkpoint = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
+
     def checkpoint(ts):
         save_checkpoint(run_dir, host["iteration"], ts, host)
+        last_checkpoint[0] = time.time()
 
     if host["last_snapshot_episodes"] < 0:
         snapshot(ts)  # the initial policy: episode 0 of every emergence timeline
@@ -1465,7 +1473,8 @@ def train(args: Args, progress: bool = True) -> str:
             writer.add_scalar("perf/iteration_s", dt, it)
             if host["episodes"] // args.snapshot_every_episodes > max(host["last_snapshot_episodes"], 0) // args.snapshot_every_episodes:
                 snapshot(ts)
-            if args.checkpoint_every and it % args.checkpoint_every == 0 and not done():
+            if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_checkpoint[0],
+                                     args.checkpoint_every_s) and not done():
                 checkpoint(ts)
             bar.update(min(host["episodes"], args.total_episodes) - bar.n)
             # tqdm's ETA assumes this iteration's episode count, far too many while OP3 still falls;

@@ -347,3 +347,11 @@ def test_atomic_writes(tmp_path):
     np.testing.assert_array_equal(np.load(tmp_path / "arr.npy"), np.arange(3))
     common.atomic_write_text(path, "new")
     assert path.read_text() == "new"
+
+
+# -- command-line runs -------------------------------------------------------------------------
+def test_checkpoint_due_by_iterations_or_wall_time():
+    assert common.checkpoint_due(50, 50, 1.0, 600.0) and not common.checkpoint_due(49, 50, 1.0, 600.0)
+    assert common.checkpoint_due(49, 50, 600.0, 600.0)  # wall time alone
+    assert not common.checkpoint_due(49, 50, 10_000.0, 0.0)  # 0 turns the clock off ...
+    assert not common.checkpoint_due(7, 0, 1.0, 600.0) and common.checkpoint_due(7, 0, 601.0, 600.0)  # ... and iterations

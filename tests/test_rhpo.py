@@ -206,7 +206,8 @@ def test_wrong_env_and_damaged_bank_refused(tmp_path, capsys):
 
 def test_bad_seed_counts_refused_before_a_run_dir_is_made(tmp_path):
     for argv, match in [(["--num-seeds", "0"], "--num-seeds must be positive"),
-                        (["--num-seeds", "2", "--track"], "use --num-seeds 1 with --track")]:
+                        (["--num-seeds", "2", "--track"], "use --num-seeds 1 with --track"),
+                        (["--checkpoint-every-s", "-5"], "--checkpoint-every-s must be >= 0, got -5.0")]:
         with pytest.raises(SystemExit, match=match):
             rh.main(["--phase", "none", "--run-root", str(tmp_path), *argv])
     assert os.listdir(tmp_path) == []

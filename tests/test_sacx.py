@@ -245,6 +245,7 @@ def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full
 
 def test_bad_input_is_one_line_before_a_run_dir_is_made(tmp_path):
     for argv, match in [(["--checkpoint-every", "-1"], r"--checkpoint-every must be >= 0, got -1"),
+                        (["--checkpoint-every-s", "-1"], r"--checkpoint-every-s must be >= 0, got -1.0"),
                         (["--num-envs", "0"], "--num-envs must be positive, got 0"),
                         (["--batch-size", "0"], "--batch-size must be positive, got 0"),
                         (["--task", "nonexistent_task"], r"unknown task\(s\) \['nonexistent_task'\] for env 'jaco'"),

@@ -319,8 +319,10 @@ def runs(tiny, tmp_path_factory):
     tmp_path = tmp_path_factory.mktemp("runs")
     # The full run also evaluates every 2nd snapshot during training (one compiled evaluator).
     full = S.train(tiny_args(tmp_path, exp_name="full", max_iterations=4, eval_every_snapshots=2), progress=False)
-    part = S.train(tiny_args(tmp_path, exp_name="part", max_iterations=2), progress=False)
-    assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == ["2"]
+    # The part checkpoints by wall time only (every iteration here): 1, then 2 at its end.
+    part = S.train(tiny_args(tmp_path, exp_name="part", max_iterations=2, checkpoint_every=0, checkpoint_every_s=1e-9),
+                   progress=False)
+    assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == ["1", "2"]
     S.train(S.Args(resume=part, max_iterations=4), progress=False)
     return full, part
 
@@ -466,6 +468,8 @@ def test_bad_input_is_one_clear_line(tmp_path):
         S.main(["--batch-size", "0", "--run-root", str(tmp_path)])
     with pytest.raises(SystemExit, match="unknown env 'op4'"):
         S.main(["--env", "op4", "--run-root", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--checkpoint-every-s must be >= 0"):
+        S.main(["--checkpoint-every-s", "-1", "--run-root", str(tmp_path)])
     with pytest.raises(SystemExit, match="no config.json"):
         S.main(["--resume", str(tmp_path)])
     assert os.listdir(tmp_path) == []  # no refused command left a run directory behind
