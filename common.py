@@ -29,7 +29,9 @@ import contextlib
 import csv
 import dataclasses
 import functools
+import hashlib
 import io
+import json
 import math
 import os
 import tempfile
@@ -59,7 +61,7 @@ LEARNING_CURVE_INCHES = (7.0, 4.5)
 
 
 # ---------------------------------------------------------------------------------------------
-# Atomic file writes
+# Atomic file writes, file digests
 # ---------------------------------------------------------------------------------------------
 @contextlib.contextmanager
 def atomic_replace(path: str | os.PathLike, suffix: str | None = None):
@@ -109,6 +111,51 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+FILE_DIGESTS = "files.sha256.json"
+
+
+def _sha256_file(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_file_digests(folder: str | os.PathLike) -> None:
+    """Records the size and sha256 of every file below `folder` in `folder/FILE_DIGESTS` (atomic)."""
+    folder = str(folder)
+    files = {}
+    for root, _, names in os.walk(folder):
+        for name in names:
+            rel = os.path.relpath(os.path.join(root, name), folder)
+            if rel != FILE_DIGESTS:
+                files[rel] = [os.path.getsize(os.path.join(folder, rel)), _sha256_file(os.path.join(folder, rel))]
+    atomic_write_text(os.path.join(folder, FILE_DIGESTS), json.dumps(dict(sorted(files.items()))))
+
+
+def file_digest_problem(folder: str | os.PathLike) -> str | None:
+    """None if every file that `folder/FILE_DIGESTS` lists has its recorded size and sha256 (or
+    there is no such list, as in folders written before it existed); else what is wrong, briefly."""
+    path = os.path.join(str(folder), FILE_DIGESTS)
+    if not os.path.exists(path):
+        return None
+    try:
+        with open(path) as f:
+            files = json.load(f)
+    except (OSError, ValueError):
+        return f"{FILE_DIGESTS} unreadable"
+    for rel, (size, sha) in files.items():
+        full = os.path.join(str(folder), rel)
+        if not os.path.exists(full):
+            return f"{rel} missing"
+        if os.path.getsize(full) != size:
+            return f"{rel} has {os.path.getsize(full)} of its {size} bytes"
+        if _sha256_file(full) != sha:
+            return f"{rel} fails its checksum"
+    return None
+
+
 # ---------------------------------------------------------------------------------------------
 # Command-line runs
 # ---------------------------------------------------------------------------------------------
@@ -142,6 +189,13 @@ def checkpoint_due(iteration: int, every_iterations: int, seconds_since_last: fl
     `every_seconds` of wall time have passed since the last checkpoint (0 turns either off)."""
     return bool((every_iterations and iteration % every_iterations == 0)
                 or (every_seconds and seconds_since_last >= every_seconds))
+
+
+def no_checkpoint_message(run_dir: str, script: str) -> str:
+    """The one line for `--resume` of a run directory that holds no complete checkpoint."""
+    return (f"{run_dir} holds no complete checkpoint: the run stopped before it wrote its first one "
+            f"(--checkpoint-every / --checkpoint-every-s), so there is nothing to continue from; run the "
+            f"{script} command again without --resume (it starts a new run directory; {run_dir} can be deleted)")
 
 
 # ---------------------------------------------------------------------------------------------

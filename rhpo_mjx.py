@@ -858,6 +858,7 @@ def save_checkpoint(run_dir: str, step: int, ts: TrainState, meta: dict) -> None
         mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(leaves), meta=ocp.args.JsonSave(meta)),
                  force=True)
         mgr.wait_until_finished()
+    common.write_file_digests(os.path.join(run_dir, "checkpoints", str(step)))  # see selmo_mjx.save_checkpoint
 
 
 def restore_checkpoint(run_dir: str, template: TrainState) -> tuple[TrainState, dict]:
@@ -865,14 +866,18 @@ def restore_checkpoint(run_dir: str, template: TrainState) -> tuple[TrainState, 
     import orbax.checkpoint as ocp
 
     if not os.path.isdir(os.path.join(run_dir, "checkpoints")):
-        raise ValueError(f"no checkpoints in {run_dir}: pass a run directory that rhpo_mjx.py wrote")
+        raise ValueError(common.no_checkpoint_message(run_dir, "rhpo_mjx.py"))
     t_leaves, treedef = jax.tree.flatten(template)
     abstract = {f"{i:05d}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
                 for i, x in enumerate(t_leaves) if x.size}
     with _ckpt_manager(run_dir, create=False) as mgr:
         step = mgr.latest_step()
         if step is None:
-            raise ValueError(f"no complete checkpoint in {run_dir}/checkpoints")
+            raise ValueError(common.no_checkpoint_message(run_dir, "rhpo_mjx.py"))
+        problem = common.file_digest_problem(os.path.join(run_dir, "checkpoints", str(step)))
+        if problem:
+            raise ValueError(f"checkpoint {run_dir}/checkpoints/{step} is damaged ({problem}); "
+                             "delete that folder to fall back to the previous one")
         try:
             out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
                                                             meta=ocp.args.JsonRestore()))

@@ -696,8 +696,10 @@ def save_checkpoint(run_dir, state, meta):
 
 def _read_checkpoint(run_dir):
     path = os.path.join(run_dir, CHECKPOINT)
+    if not os.path.exists(path) and os.path.exists(os.path.join(run_dir, "config.json")):
+        raise FileNotFoundError(common.no_checkpoint_message(run_dir, "sacx_mjx.py"))
     if not os.path.exists(path):
-        raise FileNotFoundError(f"no checkpoint at {path}")
+        raise FileNotFoundError(f"no checkpoint at {path}: pass a run directory that sacx_mjx.py wrote")
     try:
         with open(path, "rb") as f:
             return path, flax.serialization.msgpack_restore(f.read())

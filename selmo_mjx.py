@@ -1115,7 +1115,13 @@ def bank_append(path: str, stacked_params, episodes: Sequence[int], wall_times: 
 
 
 def bank_truncate(path: str, num_snapshots: int) -> None:
-    """Keep only the first `num_snapshots` snapshots (chunk granularity; used on resume)."""
+    """Keep only the first `num_snapshots` snapshots (chunk granularity; used on resume).
+
+    The kept chunks are checked against their checksums first (a damaged bank is refused before
+    any training would append to it), and afterwards the chunk and temporary files the manifest
+    no longer lists are deleted: the snapshots taken after the checkpoint, and a chunk written
+    just before a kill that never got into the manifest.
+    """
     manifest = _read_manifest(path)
     kept, total = [], 0
     for c in manifest["chunks"]:
@@ -1125,8 +1131,29 @@ def bank_truncate(path: str, num_snapshots: int) -> None:
         total += len(c["episodes"])
     if total != num_snapshots:
         raise BankError(f"bank {path} cannot be cut at {num_snapshots} snapshots (chunk boundary)")
+    for c in kept:
+        _chunk_bytes(path, c)
     manifest["chunks"] = kept
     common.atomic_write_bytes(os.path.join(path, _MANIFEST), json.dumps(manifest).encode())
+    listed = {c["file"] for c in kept}
+    for name in os.listdir(path):  # only names this module writes: chunk_*.msgpack and their temporaries
+        ours = (name.startswith("chunk_") and name.endswith(".msgpack")) or name.startswith((".chunk_", f".{_MANIFEST}."))
+        if ours and name not in listed:
+            os.remove(os.path.join(path, name))
+
+
+def _chunk_bytes(path: str, c: dict) -> bytes:
+    """The bytes of the manifest's chunk entry `c`; a one-line BankError if missing or damaged."""
+    try:
+        with open(os.path.join(path, c["file"]), "rb") as f:
+            data = f.read()
+    except OSError:
+        raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} missing); "
+                        "restore it from an intact copy or re-export") from None
+    if len(data) != c["bytes"] or hashlib.sha256(data).hexdigest() != c["sha256"]:
+        raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} fails its checksum); "
+                        "restore it from an intact copy or re-export")
+    return data
 
 
 def bank_size(path: str) -> int:
@@ -1143,17 +1170,7 @@ def load_bank(path: str, expected_env: Optional[str] = None) -> Bank:
                         f"pass a bank trained on {expected_env}")
     chunks, structure = [], None
     for c in manifest["chunks"]:
-        cpath = os.path.join(path, c["file"])
-        try:
-            with open(cpath, "rb") as f:
-                data = f.read()
-        except OSError:
-            raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} missing); "
-                            "restore it from an intact copy or re-export") from None
-        if len(data) != c["bytes"] or hashlib.sha256(data).hexdigest() != c["sha256"]:
-            raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} fails its checksum); "
-                            "restore it from an intact copy or re-export")
-        tree = serialization.msgpack_restore(data)
+        tree = serialization.msgpack_restore(_chunk_bytes(path, c))
         shapes = jax.tree.map(lambda x: x.shape[1:], tree)
         if structure is None:
             structure = shapes
@@ -1249,6 +1266,10 @@ def save_checkpoint(run_dir: str, step: int, ts: TrainState, meta: dict) -> None
     with _ckpt_manager(run_dir, create=True) as mgr:
         mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(leaves), meta=ocp.args.JsonSave(meta)), force=True)
         mgr.wait_until_finished()
+    # Every file's sha256, so that restore refuses a damaged checkpoint before orbax reads it: a
+    # failed orbax read raises one error but leaves thousands of lines of asyncio/TensorStore
+    # tracebacks on the terminal as the rest of its reads fail after it.
+    common.write_file_digests(os.path.join(run_dir, "checkpoints", str(step)))
 
 
 def restore_checkpoint(run_dir: str, template: TrainState) -> tuple[TrainState, dict]:
@@ -1256,14 +1277,18 @@ def restore_checkpoint(run_dir: str, template: TrainState) -> tuple[TrainState, 
     import orbax.checkpoint as ocp
 
     if not os.path.isdir(os.path.join(run_dir, "checkpoints")):
-        raise CheckpointError(f"no checkpoints in {run_dir}: pass a run directory that selmo_mjx.py wrote")
+        raise CheckpointError(common.no_checkpoint_message(run_dir, "selmo_mjx.py"))
     t_leaves, treedef = jax.tree.flatten(template)
     abstract = {f"{i:05d}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
                 for i, x in enumerate(t_leaves) if x.size}
     with _ckpt_manager(run_dir, create=False) as mgr:
         step = mgr.latest_step()
         if step is None:
-            raise CheckpointError(f"no complete checkpoint in {run_dir}/checkpoints: start a new run")
+            raise CheckpointError(common.no_checkpoint_message(run_dir, "selmo_mjx.py"))
+        problem = common.file_digest_problem(os.path.join(run_dir, "checkpoints", str(step)))
+        if problem:
+            raise CheckpointError(f"checkpoint {run_dir}/checkpoints/{step} is damaged ({problem}); "
+                                  "delete that folder to fall back to the previous one")
         try:
             out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
         except Exception as e:  # orbax/tensorstore raise many types; all mean the same to a user

@@ -355,3 +355,21 @@ def test_checkpoint_due_by_iterations_or_wall_time():
     assert common.checkpoint_due(49, 50, 600.0, 600.0)  # wall time alone
     assert not common.checkpoint_due(49, 50, 10_000.0, 0.0)  # 0 turns the clock off ...
     assert not common.checkpoint_due(7, 0, 1.0, 600.0) and common.checkpoint_due(7, 0, 601.0, 600.0)  # ... and iterations
+
+
+def test_file_digests_find_a_truncated_changed_or_missing_file(tmp_path):
+    folder = tmp_path / "ckpt"
+    (folder / "state" / "d").mkdir(parents=True)
+    (folder / "state" / "d" / "a").write_bytes(b"x" * 1000)
+    (folder / "meta").write_text("{}")
+    assert common.file_digest_problem(folder) is None  # no list (a checkpoint from before): nothing to check
+    common.write_file_digests(folder)
+    assert common.file_digest_problem(folder) is None
+    os.truncate(folder / "state" / "d" / "a", 500)
+    assert common.file_digest_problem(folder) == os.path.join("state", "d", "a") + " has 500 of its 1000 bytes"
+    (folder / "state" / "d" / "a").write_bytes(b"y" * 1000)
+    assert common.file_digest_problem(folder).endswith("fails its checksum")
+    os.remove(folder / "meta")
+    common.write_file_digests(folder)
+    (folder / "state" / "d" / "a").unlink()
+    assert common.file_digest_problem(folder) == os.path.join("state", "d", "a") + " missing"

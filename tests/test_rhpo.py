@@ -213,6 +213,14 @@ def test_bad_seed_counts_refused_before_a_run_dir_is_made(tmp_path):
     assert os.listdir(tmp_path) == []
 
 
+def test_resume_of_a_run_without_a_checkpoint_says_what_happened(tmp_path):
+    for stage in ("no folder", "an unfinished save"):
+        with pytest.raises(ValueError, match="holds no complete checkpoint: the run stopped before it wrote its first "
+                                             "one .* run the rhpo_mjx.py command again without --resume"):
+            rh.restore_checkpoint(str(tmp_path), None)
+        (tmp_path / "checkpoints" / "25.orbax-checkpoint-tmp-1").mkdir(parents=True, exist_ok=True)
+
+
 # -- JACO smoke run and resume ------------------------------------------------------------------------
 def _tiny(tmp_path, bank, **kw):
     base = dict(env="jaco", task="lift_red", bank=bank, phase="early", early=(0, 1000), num_skills=2,

@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import json
 import math
 import os
 
@@ -255,6 +256,15 @@ def test_bad_input_is_one_line_before_a_run_dir_is_made(tmp_path):
             sx.main([*argv, "--run-root", str(tmp_path)])
         assert str(e.value).startswith("sacx_mjx.py: error: ") and "\n" not in str(e.value)
         assert os.listdir(tmp_path) == [], argv
+
+
+def test_resume_of_a_run_without_a_checkpoint_says_what_happened(tmp_path):
+    with open(tmp_path / "config.json", "w") as f:  # what a run killed before its first checkpoint has
+        json.dump(dataclasses.asdict(sx.Args()), f)
+    with pytest.raises(SystemExit, match="holds no complete checkpoint: the run stopped before it wrote its first one"):
+        sx.main(["--resume", str(tmp_path)])
+    with pytest.raises(SystemExit, match="pass a run directory that sacx_mjx.py wrote"):
+        sx.main(["--resume", str(tmp_path / "elsewhere")])
 
 
 def test_bad_seed_counts_refused_before_a_run_dir_is_made(tmp_path):

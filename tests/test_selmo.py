@@ -390,6 +390,67 @@ def test_evaluate_films_a_snapshot(tiny, runs, offscreen_gl):
     assert frames.ndim == 4 and 2 <= frames.shape[0] <= args.episode_length + 1
 
 
+def test_resume_checks_the_bank_and_removes_what_a_kill_left(runs, tmp_path):
+    full, _ = runs
+    run = str(tmp_path / "run")
+    shutil.copytree(full, run)
+    bank = os.path.join(run, "bank")
+    files = [c["file"] for c in json.load(open(os.path.join(bank, "manifest.json")))["chunks"]]
+    assert len(files) >= 3
+    # A kill leaves a chunk written just before it that never reached the manifest, and temporaries.
+    leftovers = ["chunk_999999_1_1.msgpack", ".chunk_999999_1_1.msgpack.x1.tmp.msgpack", ".manifest.json.x2.tmp.json"]
+    for name in leftovers:
+        with open(os.path.join(bank, name), "wb") as f:
+            f.write(b"partial")
+    with open(os.path.join(bank, "notes.txt"), "w") as f:
+        f.write("not the bank's: kept")
+    S.bank_truncate(bank, len(files) - 1)  # as a resume from a checkpoint before the last snapshot does
+    assert sorted(os.listdir(bank)) == sorted(files[:-1] + ["manifest.json", "notes.txt"])
+    assert len(S.load_bank(bank)) == len(files) - 1
+
+    # A damaged chunk that the resume keeps: one line, before any training, nothing changed.
+    run = str(tmp_path / "damaged")
+    shutil.copytree(full, run)
+    bank = os.path.join(run, "bank")
+    chunk = os.path.join(bank, files[1])
+    os.truncate(chunk, os.path.getsize(chunk) - 10)
+    before = {p: os.path.getmtime(p) for p in glob.glob(os.path.join(run, "**"), recursive=True)}
+    with pytest.raises(SystemExit, match=r"snapshot bank .* is damaged \(chunk .* fails its checksum\)") as e:
+        S.main(["--resume", run, "--max-iterations", "6"])
+    assert "\n" not in str(e.value)
+    assert {p: os.path.getmtime(p) for p in glob.glob(os.path.join(run, "**"), recursive=True)} == before
+
+
+def test_resume_of_a_run_without_a_checkpoint_says_what_happened(runs, tmp_path):
+    full, _ = runs
+    run = tmp_path / "stopped_early"
+    run.mkdir()
+    shutil.copy(os.path.join(full, "config.json"), run)  # what a run killed before its first checkpoint has
+    for stage in ("no folder", "an unfinished save"):
+        with pytest.raises(SystemExit, match="holds no complete checkpoint: the run stopped before it wrote its first "
+                                             "one .* run the selmo_mjx.py command again without --resume"):
+            S.main(["--resume", str(run)])
+        (run / "checkpoints" / "2.orbax-checkpoint-tmp-1").mkdir(parents=True, exist_ok=True)
+
+
+def test_damaged_checkpoint_is_one_line_and_nothing_else(runs, tmp_path):
+    """Through the command line, as a user sees it: orbax's failed reads used to add thousands of
+    lines of asyncio and TensorStore tracebacks after the error."""
+    full, _ = runs
+    run = str(tmp_path / "run")
+    shutil.copytree(full, run)
+    data = max(glob.glob(os.path.join(run, "checkpoints", "4", "state", "**", "d", "*"), recursive=True),
+               key=os.path.getsize)
+    os.truncate(data, 0)
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, os.path.join(repo, "selmo_mjx.py"), "--resume", run], cwd=repo,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 1 and r.stdout == "", (r.stdout, r.stderr[-3000:])
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"selmo_mjx.py: error: checkpoint {run}/checkpoints/4 is damaged ("), \
+        r.stderr[-3000:]
+
+
 # ---------------------------------------------------------------------------------------------
 # Bank
 # ---------------------------------------------------------------------------------------------
