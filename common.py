@@ -32,6 +32,7 @@ import functools
 import hashlib
 import io
 import json
+import logging
 import math
 import os
 import tempfile
@@ -196,6 +197,43 @@ def no_checkpoint_message(run_dir: str, script: str) -> str:
     return (f"{run_dir} holds no complete checkpoint: the run stopped before it wrote its first one "
             f"(--checkpoint-every / --checkpoint-every-s), so there is nothing to continue from; run the "
             f"{script} command again without --resume (it starts a new run directory; {run_dir} can be deleted)")
+
+
+# Python loggers of libraries these scripts drive whose warnings a user can do nothing about:
+# orbax logs through absl (e.g. "Removing existing directory since it is not finalized" when a save
+# was cut off by a kill), and such lines used to land inside the progress bar.
+QUIET_LOGGERS = ("absl",)
+
+
+class _BelowErrorTo(logging.Filter):
+    """Lets ERROR and above through; writes the rest to a file (or drops them)."""
+
+    def __init__(self, path: str | None):
+        super().__init__()
+        self.path = path
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno >= logging.ERROR:
+            return True
+        if self.path:
+            with contextlib.suppress(OSError), open(self.path, "a") as f:
+                f.write(f"{record.levelname} {record.name} {record.getMessage()}\n")
+        return False
+
+
+def quiet_third_party(log_path: str | None = None) -> Callable[[], None]:
+    """Keeps warnings of `QUIET_LOGGERS` off the terminal (the progress bar) from now on: they go
+    to `log_path` (or nowhere); their errors still print. Returns the function that undoes it."""
+    flt = _BelowErrorTo(log_path)
+    loggers = [logging.getLogger(name) for name in QUIET_LOGGERS]
+    for lg in loggers:
+        lg.addFilter(flt)
+
+    def undo() -> None:
+        for lg in loggers:
+            lg.removeFilter(flt)
+
+    return undo
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1034,6 +1034,7 @@ def train(args: Args, progress: bool = True) -> str:
                initial=min(host["iteration"], total_iters) * steps_per_iter * args.num_seeds,
                unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
     last_return = host["rows"][0][-1]["eval_return_mean"] if host["rows"][0] else None
+    restore_logs = common.quiet_third_party(os.path.join(run_dirs[0], "third_party.log"))
     try:
         while host["iteration"] < total_iters:
             t_start = time.time()
@@ -1065,6 +1066,7 @@ def train(args: Args, progress: bool = True) -> str:
         if host["iteration"] != start_iteration or not resuming:
             save(host["iteration"])
     finally:
+        restore_logs()
         bar.close()
         for w in writers:
             w.close()

@@ -821,6 +821,7 @@ def train(args: Args) -> str:
     bar = tqdm(total=total_iters * steps_per_iter * args.num_seeds, initial=it * steps_per_iter * args.num_seeds,
                unit="step", dynamic_ncols=True)
     learner_names = ("q/", "retrace", "rho/", "critic", "policy", "mpo/", "losses/")
+    restore_logs = common.quiet_third_party(os.path.join(run_dirs[0], "third_party.log"))
     while it < total_iters:
         t0 = time.time()
         replay_after = min((it + 1) * args.num_envs, args.replay_size)
@@ -864,6 +865,7 @@ def train(args: Args) -> str:
         if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_save[0], args.checkpoint_every_s) \
                 or it == total_iters:
             checkpoint()
+    restore_logs()
     bar.close()
     for w in writers:
         w.close()

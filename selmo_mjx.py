@@ -1473,6 +1473,7 @@ def train(args: Args, progress: bool = True) -> str:
     start_iteration, wall_time_before = host["iteration"], host["wall_time"]
     bar = tqdm(total=args.total_episodes, initial=min(host["episodes"], args.total_episodes), unit="ep",
                disable=not progress, dynamic_ncols=True)
+    restore_logs = common.quiet_third_party(os.path.join(run_dir, "third_party.log"))
     try:
         while not done():
             t_start = time.time()
@@ -1514,6 +1515,7 @@ def train(args: Args, progress: bool = True) -> str:
         if host["iteration"] != start_iteration or not resuming:
             checkpoint(ts)
     finally:
+        restore_logs()
         bar.close()
         writer.close()
         if args.track:

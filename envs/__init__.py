@@ -9,8 +9,10 @@ See `envs.base` for the contract every env keeps.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.metadata
+import io
 import os
 
 
@@ -29,7 +31,14 @@ _JAXLIB = tuple(int(x) for x in importlib.metadata.version("jaxlib").split(".")[
 if _JAXLIB < (0, 11):
     add_xla_flag("--xla_cpu_use_fusion_emitters=false")
 
-from envs.base import MjxEnv, wrap_for_training  # noqa: E402
+# MJX imports its optional Warp backend (NVIDIA's GPU kernels, unused here) and, where Warp is not
+# installed, prints "Failed to import warp: ..." and "Failed to import mujoco_warp: ..." to stdout
+# on every run. Those two lines are dropped; anything else printed during the import is kept.
+with contextlib.redirect_stdout(io.StringIO()) as _printed:
+    from envs.base import MjxEnv, wrap_for_training  # noqa: E402
+for _line in _printed.getvalue().splitlines():
+    if not _line.startswith(("Failed to import warp:", "Failed to import mujoco_warp:")):
+        print(_line)
 
 # name -> (module, class); modules import lazily so that `envs.make("op3")` never pays for JACO.
 _REGISTRY = {

@@ -373,3 +373,35 @@ def test_file_digests_find_a_truncated_changed_or_missing_file(tmp_path):
     common.write_file_digests(folder)
     (folder / "state" / "d" / "a").unlink()
     assert common.file_digest_problem(folder) == os.path.join("state", "d", "a") + " missing"
+
+
+def test_quiet_third_party_moves_warnings_to_a_file_and_keeps_errors(tmp_path):
+    import logging
+
+    seen = []
+    handler = logging.Handler()
+    handler.emit = lambda record: seen.append(record.getMessage())
+    absl = logging.getLogger("absl")
+    absl.addHandler(handler)
+    try:
+        undo = common.quiet_third_party(str(tmp_path / "third_party.log"))
+        absl.warning("Removing existing directory since it is not finalized.")
+        absl.error("a real error")
+        undo()
+        absl.warning("after")
+    finally:
+        absl.removeHandler(handler)
+    assert seen == ["a real error", "after"]
+    assert (tmp_path / "third_party.log").read_text() == "WARNING absl Removing existing directory since it is not finalized.\n"
+
+
+def test_importing_the_scripts_prints_nothing():
+    """MJX's 'Failed to import warp' lines (its optional GPU backend) stay off a user's terminal."""
+    import subprocess
+    import sys
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, "-c", "import selmo_mjx, rhpo_mjx, sacx_mjx"], cwd=repo, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout == "" and "warp" not in r.stderr, (r.stdout, r.stderr[-2000:])
