@@ -199,6 +199,28 @@ def no_checkpoint_message(run_dir: str, script: str) -> str:
             f"{script} command again without --resume (it starts a new run directory; {run_dir} can be deleted)")
 
 
+def keep_redrawing(bar, every_s: float = 10.0) -> Callable[[], None]:
+    """Redraws the tqdm `bar` every `every_s` seconds from a daemon thread, so that its elapsed time
+    moves while an iteration runs for minutes (a CPU) instead of looking hung; returns the function
+    that stops it. The compiled iteration releases the GIL, so the thread gets to run."""
+    import threading
+
+    stop = threading.Event()
+
+    def run() -> None:
+        while not stop.wait(every_s):
+            bar.refresh()
+
+    thread = threading.Thread(target=run, name="redraw-progress", daemon=True)
+    thread.start()
+
+    def halt() -> None:
+        stop.set()
+        thread.join()
+
+    return halt
+
+
 # Python loggers of libraries these scripts drive whose warnings a user can do nothing about:
 # orbax logs through absl (e.g. "Removing existing directory since it is not finalized" when a save
 # was cut off by a kill), and such lines used to land inside the progress bar.

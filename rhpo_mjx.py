@@ -1034,6 +1034,7 @@ def train(args: Args, progress: bool = True) -> str:
                initial=min(host["iteration"], total_iters) * steps_per_iter * args.num_seeds,
                unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
     last_return = host["rows"][0][-1]["eval_return_mean"] if host["rows"][0] else None
+    stop_redrawing = common.keep_redrawing(bar) if progress else (lambda: None)
     restore_logs = common.quiet_third_party(os.path.join(run_dirs[0], "third_party.log"))
     try:
         while host["iteration"] < total_iters:
@@ -1067,6 +1068,7 @@ def train(args: Args, progress: bool = True) -> str:
             save(host["iteration"])
     finally:
         restore_logs()
+        stop_redrawing()
         bar.close()
         for w in writers:
             w.close()

@@ -821,6 +821,7 @@ def train(args: Args) -> str:
     bar = tqdm(total=total_iters * steps_per_iter * args.num_seeds, initial=it * steps_per_iter * args.num_seeds,
                unit="step", dynamic_ncols=True)
     learner_names = ("q/", "retrace", "rho/", "critic", "policy", "mpo/", "losses/")
+    stop_redrawing = common.keep_redrawing(bar)
     restore_logs = common.quiet_third_party(os.path.join(run_dirs[0], "third_party.log"))
     while it < total_iters:
         t0 = time.time()
@@ -866,6 +867,7 @@ def train(args: Args) -> str:
                 or it == total_iters:
             checkpoint()
     restore_logs()
+    stop_redrawing()
     bar.close()
     for w in writers:
         w.close()

@@ -1392,6 +1392,59 @@ def write_videos(run_dir: str, env, bank: "Bank", results: dict, args: Args) -> 
     return paths
 
 
+# What an iteration costs on a 2-core CPU (jaxlib 0.10.2), measured:
+#  - OP3 at the default size (1024 envs x 50 steps, 512 + 512 updates of B = 64 x T = 50), the
+#    README's 2026-12-17 run: 15 min 40 s for the first iteration (940 s), after a 79 s compile.
+#  - OP3's collect alone, 2026-12-18: 64 envs x 50 steps with 1 + 1 updates (--samples-per-insert 1)
+#    took 8.0-10.1 s per iteration, ~400 env steps/s, with another test run on the same 2 cores.
+#  - JACO's env alone (BENCHMARKS.md, bench_envs at 32 envs, 2026-12-17): ~480 control steps/s.
+# The learner's share is the rest of the 940 s: (940 - 51,200 / 400) / 1024 = 0.793 s per update
+# of 64 x 50 transitions. A size is scaled from these by its env steps and by its updates x B x T;
+# JACO's learner takes OP3's update cost (its networks differ only in input and output widths).
+# Check, 2026-12-18: the OP3 quick look below scales to 59 s per iteration and measured 81-86 s
+# per iteration while another test run shared the 2 cores (load average 3.4).
+CPU_ENV_STEPS_PER_S = {"op3": 400.0, "jaco": 480.0}
+CPU_UPDATE_S = 0.793  # one model or policy update of 64 trajectories x 50 steps
+CPU_MEASURED_CORES = 2
+# A run small enough to watch on a CPU; JACO at 32 envs, below the size that hangs (README, Known problem).
+QUICK_LOOK = dict(num_envs=64, total_episodes=2000, model_replay_size=4096, policy_replay_size=4096)
+QUICK_LOOK_ENVS = {"jaco": 32}
+
+
+def cpu_iteration_s(env_name: str, num_envs: int, traj_len: int, updates: int, batch_size: int) -> float:
+    """Seconds per iteration on 2 CPU cores, scaled from the measurements above."""
+    env_s = num_envs * traj_len / CPU_ENV_STEPS_PER_S.get(env_name, CPU_ENV_STEPS_PER_S["op3"])
+    return env_s + updates * (batch_size / 64) * (traj_len / 50) * CPU_UPDATE_S
+
+
+def _duration(s: float) -> str:
+    s = round(s)
+    if s < 90:
+        return f"{s:.0f} s"
+    if s < 5400:
+        return f"{s // 60:.0f} min {s % 60:.0f} s"
+    return f"{s / 3600:.1f} h" if s < 172800 else f"{s / 86400:.1f} days"
+
+
+def cpu_expectation(args: Args, episode_length: int, k_model: int, k_policy: int) -> str:
+    """Two lines, printed before compiling on a CPU: what an iteration and the run will take, and
+    the flags of a quick look."""
+    it_s = cpu_iteration_s(args.env, args.num_envs, args.traj_len, k_model + k_policy, args.batch_size)
+    iterations = math.ceil(args.total_episodes * episode_length / (args.num_envs * args.traj_len))
+    quick = {**QUICK_LOOK, "num_envs": QUICK_LOOK_ENVS.get(args.env, QUICK_LOOK["num_envs"])}
+    q = Args(env=args.env, **quick)
+    quick_s = cpu_iteration_s(q.env, q.num_envs, q.traj_len, sum(learner_steps(q)), q.batch_size)
+    flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in quick.items())
+    hang = ("; JACO above 32 envs has hung on 2 cores (README, Known problem)"
+            if args.env == "jaco" and args.num_envs > 32 else "")
+    return (f"CPU ({os.cpu_count()} cores): an iteration of this size takes about {_duration(it_s)} on "
+            f"{CPU_MEASURED_CORES} cores (measured at the default size, scaled), the episode count moves when one "
+            f"ends, and this run needs up to {iterations} iterations ({_duration(iterations * it_s)}) once episodes "
+            f"are full length{hang}.\n"
+            f"For a quick look on a CPU: python selmo_mjx.py --env {args.env} {flags} "
+            f"(about {_duration(quick_s)} per iteration)")
+
+
 def train(args: Args, progress: bool = True) -> str:
     """Run (or resume) a SelMo experiment; returns the run directory."""
     from tensorboardX import SummaryWriter
@@ -1437,6 +1490,8 @@ def train(args: Args, progress: bool = True) -> str:
     if progress:  # compiling takes ~1 min on a GPU and several on a CPU: say so before the wait
         print(f"run directory: {run_dir}\ncompiling one iteration ({args.num_envs} actors x {args.traj_len} steps, "
               f"{k_model} model + {k_policy} policy steps) on {jax.devices()[0].device_kind} ...", flush=True)
+        if jax.default_backend() == "cpu":  # an iteration is minutes here: say how many before the first
+            print(cpu_expectation(args, env.episode_length, k_model, k_policy), flush=True)
     t0 = time.time()
     iteration_fn = learner.iteration.lower(ts).compile()  # compile once, outside the timed loop
     writer.add_scalar("perf/compile_s", time.time() - t0, host["iteration"])
@@ -1461,7 +1516,11 @@ def train(args: Args, progress: bool = True) -> str:
         save_checkpoint(run_dir, host["iteration"], ts, host)
         last_checkpoint[0] = time.time()
 
+    # The bar shows at once what runs until the first iteration reports (minutes on a CPU).
+    bar = tqdm(total=args.total_episodes, initial=min(host["episodes"], args.total_episodes), unit="ep",
+               disable=not progress, dynamic_ncols=True)
     if host["last_snapshot_episodes"] < 0:
+        bar.set_postfix_str("evaluating the initial policy" if args.eval_every_snapshots else "saving the initial policy")
         snapshot(ts)  # the initial policy: episode 0 of every emergence timeline
 
     t_invocation = time.time()
@@ -1471,8 +1530,8 @@ def train(args: Args, progress: bool = True) -> str:
                 or 0 < args.stop_after_s <= time.time() - t_invocation)
 
     start_iteration, wall_time_before = host["iteration"], host["wall_time"]
-    bar = tqdm(total=args.total_episodes, initial=min(host["episodes"], args.total_episodes), unit="ep",
-               disable=not progress, dynamic_ncols=True)
+    bar.set_postfix_str(f"iteration {host['iteration'] + 1} running")
+    stop_redrawing = common.keep_redrawing(bar) if progress else (lambda: None)
     restore_logs = common.quiet_third_party(os.path.join(run_dir, "third_party.log"))
     try:
         while not done():
@@ -1516,6 +1575,7 @@ def train(args: Args, progress: bool = True) -> str:
             checkpoint(ts)
     finally:
         restore_logs()
+        stop_redrawing()
         bar.close()
         writer.close()
         if args.track:

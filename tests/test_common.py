@@ -395,6 +395,24 @@ def test_quiet_third_party_moves_warnings_to_a_file_and_keeps_errors(tmp_path):
     assert (tmp_path / "third_party.log").read_text() == "WARNING absl Removing existing directory since it is not finalized.\n"
 
 
+def test_keep_redrawing_refreshes_until_stopped():
+    import time
+
+    class Bar:
+        refreshes = 0
+
+        def refresh(self):
+            self.refreshes += 1
+
+    bar = Bar()
+    stop = common.keep_redrawing(bar, every_s=0.01)
+    time.sleep(0.2)
+    stop()
+    count = bar.refreshes
+    time.sleep(0.05)
+    assert count >= 3 and bar.refreshes == count
+
+
 def test_importing_the_scripts_prints_nothing():
     """MJX's 'Failed to import warp' lines (its optional GPU backend) stay off a user's terminal."""
     import subprocess

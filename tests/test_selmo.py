@@ -4,8 +4,10 @@ Every test that runs the env uses the ONE tiny config `TINY` so that the iterati
 (the OP3 step alone takes 1-2 min to compile on a small CPU); `selmo_mjx.get_learner` reuses it.
 """
 
+import contextlib
 import dataclasses
 import glob
+import io
 import json
 import os
 import shutil
@@ -315,21 +317,24 @@ def _final_state(run_dir, learner):
 
 @pytest.fixture(scope="module")
 def runs(tiny, tmp_path_factory):
-    """(full, part): 4 iterations uninterrupted, and 2 then resumed to 4 (the tests below read them)."""
+    """(full, part, printed): 4 iterations uninterrupted, 2 then resumed to 4 (the tests below
+    read them), and what the full run printed to the terminal."""
     tmp_path = tmp_path_factory.mktemp("runs")
     # The full run also evaluates every 2nd snapshot during training (one compiled evaluator).
-    full = S.train(tiny_args(tmp_path, exp_name="full", max_iterations=4, eval_every_snapshots=2), progress=False)
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        full = S.train(tiny_args(tmp_path, exp_name="full", max_iterations=4, eval_every_snapshots=2))
     # The part checkpoints by wall time only (every iteration here): 1, then 2 at its end.
     part = S.train(tiny_args(tmp_path, exp_name="part", max_iterations=2, checkpoint_every=0, checkpoint_every_s=1e-9),
                    progress=False)
     assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == ["1", "2"]
     S.train(S.Args(resume=part, max_iterations=4), progress=False)
-    return full, part
+    return full, part, out.getvalue() + err.getvalue()
 
 
 def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
     args, env, learner = tiny
-    full, part = runs
+    full, part, _ = runs
 
     # Smoke: checkpoint, TensorBoard scalars, a bank whose snapshots run under vmap.
     tags = set(common.read_scalars(full))
@@ -383,15 +388,27 @@ def test_evaluate_films_a_snapshot(tiny, runs, offscreen_gl):
     import imageio.v3 as iio
 
     args, _, _ = tiny
-    full, _ = runs
+    full, _, _ = runs
     S.main(["--evaluate", full, "--eval-rollouts", "2", "--eval-snapshot-chunk", "1", "--capture-video",
             "--video-at-episodes", "0"])
     frames = iio.imread(os.path.join(full, "videos", "snapshot_0000_episode_0.mp4"))
     assert frames.ndim == 4 and 2 <= frames.shape[0] <= args.episode_length + 1
 
 
+def test_a_cpu_run_says_what_to_expect_at_once(runs):
+    _, _, printed = runs
+    if jax.default_backend() == "cpu":
+        assert "CPU (" in printed and "an iteration of this size takes about" in printed
+        assert "For a quick look on a CPU: python selmo_mjx.py --env op3 --num-envs 64 --total-episodes 2000" in printed
+    assert "iteration 1 running" in printed  # the bar says so before the first iteration reports
+    # The default size is the measured one: 15 min 40 s per iteration on 2 cores.
+    line = S.cpu_expectation(S.Args(), 200, *S.learner_steps(S.Args()))
+    assert "about 15 min 40 s on 2 cores" in line and "up to 391 iterations" in line and len(line.splitlines()) == 2
+    assert "hung on 2 cores" in S.cpu_expectation(S.Args(env="jaco"), 400, 512, 512)
+
+
 def test_resume_checks_the_bank_and_removes_what_a_kill_left(runs, tmp_path):
-    full, _ = runs
+    full, _, _ = runs
     run = str(tmp_path / "run")
     shutil.copytree(full, run)
     bank = os.path.join(run, "bank")
@@ -422,7 +439,7 @@ def test_resume_checks_the_bank_and_removes_what_a_kill_left(runs, tmp_path):
 
 
 def test_resume_of_a_run_without_a_checkpoint_says_what_happened(runs, tmp_path):
-    full, _ = runs
+    full, _, _ = runs
     run = tmp_path / "stopped_early"
     run.mkdir()
     shutil.copy(os.path.join(full, "config.json"), run)  # what a run killed before its first checkpoint has
@@ -436,7 +453,7 @@ def test_resume_of_a_run_without_a_checkpoint_says_what_happened(runs, tmp_path)
 def test_damaged_checkpoint_is_one_line_and_nothing_else(runs, tmp_path):
     """Through the command line, as a user sees it: orbax's failed reads used to add thousands of
     lines of asyncio and TensorStore tracebacks after the error."""
-    full, _ = runs
+    full, _, _ = runs
     run = str(tmp_path / "run")
     shutil.copytree(full, run)
     data = max(glob.glob(os.path.join(run, "checkpoints", "4", "state", "**", "d", "*"), recursive=True),
