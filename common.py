@@ -1,12 +1,21 @@
-"""Shared helpers of selmo_mjx.py, rhpo_mjx.py and sacx_mjx.py: evaluation, plots, videos, atomic I/O.
+"""Shared helpers of selmo_mjx.py, rhpo_mjx.py and sacx_mjx.py: evaluation, plots, videos, atomic I/O,
+and the plumbing of a long command-line run (flag checks, checkpoint timing, progress, quiet logs).
 
 DESIGN.md allows one small helpers module because three scripts need the same evaluation protocol
 and the same plots; everything here is a pure function of its arguments (no state, no side effects
 at import; matplotlib is used through its object API and the Agg canvas, never pyplot, so importing
-this module does not touch the global backend).
+this module does not touch the global backend). The exceptions are the run plumbing's
+`keep_redrawing` and `quiet_third_party`, which act on a progress bar and on loggers until undone.
 
 Contents, top to bottom:
-  - atomic file writes (`atomic_replace`, `atomic_write_bytes`, `atomic_write_text`)
+  - atomic file writes (`atomic_replace`, `atomic_write_bytes`, `atomic_write_text`) and file
+    digests that find a damaged folder before a reader trips on it (`write_file_digests`,
+    `file_digest_problem`)
+  - command-line runs: flag checks (`check_flags`), checkpoints by iterations or wall time
+    (`checkpoint_due`), the resume of a run without a checkpoint (`no_checkpoint_message`), a
+    progress bar that moves during a long iteration (`keep_redrawing`), third-party warnings off
+    the terminal (`quiet_third_party`)
+  - offscreen rendering: is it there, and what to install if not (`offscreen_gl_problem`)
   - batched policy evaluation of a whole snapshot bank (`evaluate_policies`, `rollout`)
   - smoothing (`exponential_smooth`), the one filter every plot uses
   - emergence timelines, paper Figs 3/4 (`write_timeline_csv`, `read_timeline_csv`, `plot_timeline`)
