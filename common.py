@@ -187,6 +187,17 @@ def check_seeds_and_replay(args: Any) -> None:
     if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
         raise ValueError("--track logs one W&B run per process: use --num-seeds 1 with --track "
                          "(TensorBoard gets every seed's logs either way)")
+    if args.track:
+        require_wandb()
+
+
+def require_wandb() -> None:
+    """Refuse --track before a run directory exists where W&B is not installed (an optional extra)."""
+    try:
+        import wandb  # noqa: F401
+    except ImportError:
+        raise ValueError("--track needs the wandb package: pip install -e \".[track]\" (or leave --track off; "
+                         "TensorBoard logs are written either way)") from None
 
 
 CHECKPOINT_EVERY_S = 600.0

@@ -1598,6 +1598,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         if args.capture_video:
             common.require_video_writer()
             common.require_offscreen_gl()
+        if args.track:
+            common.require_wandb()
         if args.evaluate is not None:
             validate_args(args)
             evaluate_run(args.evaluate, args)

@@ -350,6 +350,21 @@ def test_atomic_writes(tmp_path):
 
 
 # -- command-line runs -------------------------------------------------------------------------
+def test_track_without_wandb_is_refused_in_one_line_before_a_run_dir_is_made(tmp_path, monkeypatch):
+    import sys
+
+    import rhpo_mjx
+    import sacx_mjx
+    import selmo_mjx
+
+    monkeypatch.setitem(sys.modules, "wandb", None)  # as if not installed: import raises
+    for main, argv in [(selmo_mjx.main, []), (rhpo_mjx.main, ["--phase", "none"]), (sacx_mjx.main, [])]:
+        with pytest.raises(SystemExit, match=r'--track needs the wandb package: pip install -e "\.\[track\]"') as e:
+            main(["--track", "--run-root", str(tmp_path), *argv])
+        assert "\n" not in str(e.value)
+    assert os.listdir(tmp_path) == []
+
+
 def test_checkpoint_due_by_iterations_or_wall_time():
     assert common.checkpoint_due(50, 50, 1.0, 600.0) and not common.checkpoint_due(49, 50, 1.0, 600.0)
     assert common.checkpoint_due(49, 50, 600.0, 600.0)  # wall time alone
