@@ -1,12 +1,21 @@
-"""Shared helpers of selmo_mjx.py, rhpo_mjx.py and sacx_mjx.py: evaluation, plots, videos, atomic I/O.
+"""Shared helpers of selmo_mjx.py, rhpo_mjx.py and sacx_mjx.py: evaluation, plots, videos, atomic I/O,
+and the plumbing of a long command-line run (flag checks, checkpoint timing, progress, quiet logs).
 
 DESIGN.md allows one small helpers module because three scripts need the same evaluation protocol
 and the same plots; everything here is a pure function of its arguments (no state, no side effects
 at import; matplotlib is used through its object API and the Agg canvas, never pyplot, so importing
-this module does not touch the global backend).
+this module does not touch the global backend). The exceptions are the run plumbing's
+`keep_redrawing` and `quiet_third_party`, which act on a progress bar and on loggers until undone.
 
 Contents, top to bottom:
-  - atomic file writes (`atomic_replace`, `atomic_write_bytes`, `atomic_write_text`)
+  - atomic file writes (`atomic_replace`, `atomic_write_bytes`, `atomic_write_text`) and file
+    digests that find a damaged folder before a reader trips on it (`write_file_digests`,
+    `file_digest_problem`)
+  - command-line runs: flag checks (`check_flags`), checkpoints by iterations or wall time
+    (`checkpoint_due`), the resume of a run without a checkpoint (`no_checkpoint_message`), a
+    progress bar that moves during a long iteration (`keep_redrawing`), third-party warnings off
+    the terminal (`quiet_third_party`)
+  - offscreen rendering: is it there, and what to install if not (`offscreen_gl_problem`)
   - batched policy evaluation of a whole snapshot bank (`evaluate_policies`, `rollout`)
   - smoothing (`exponential_smooth`), the one filter every plot uses
   - emergence timelines, paper Figs 3/4 (`write_timeline_csv`, `read_timeline_csv`, `plot_timeline`)
@@ -29,7 +38,10 @@ import contextlib
 import csv
 import dataclasses
 import functools
+import hashlib
 import io
+import json
+import logging
 import math
 import os
 import tempfile
@@ -59,7 +71,7 @@ LEARNING_CURVE_INCHES = (7.0, 4.5)
 
 
 # ---------------------------------------------------------------------------------------------
-# Atomic file writes
+# Atomic file writes, file digests
 # ---------------------------------------------------------------------------------------------
 @contextlib.contextmanager
 def atomic_replace(path: str | os.PathLike, suffix: str | None = None):
@@ -107,6 +119,210 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """`atomic_write_bytes` of UTF-8 text."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+FILE_DIGESTS = "files.sha256.json"
+
+
+def _sha256_file(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_file_digests(folder: str | os.PathLike) -> None:
+    """Records the size and sha256 of every file below `folder` in `folder/FILE_DIGESTS` (atomic)."""
+    folder = str(folder)
+    files = {}
+    for root, _, names in os.walk(folder):
+        for name in names:
+            rel = os.path.relpath(os.path.join(root, name), folder)
+            if rel != FILE_DIGESTS:
+                files[rel] = [os.path.getsize(os.path.join(folder, rel)), _sha256_file(os.path.join(folder, rel))]
+    atomic_write_text(os.path.join(folder, FILE_DIGESTS), json.dumps(dict(sorted(files.items()))))
+
+
+def file_digest_problem(folder: str | os.PathLike) -> str | None:
+    """None if every file that `folder/FILE_DIGESTS` lists has its recorded size and sha256 (or
+    there is no such list, as in folders written before it existed); else what is wrong, briefly."""
+    path = os.path.join(str(folder), FILE_DIGESTS)
+    if not os.path.exists(path):
+        return None
+    try:
+        with open(path) as f:
+            files = json.load(f)
+    except (OSError, ValueError):
+        return f"{FILE_DIGESTS} unreadable"
+    for rel, (size, sha) in files.items():
+        full = os.path.join(str(folder), rel)
+        if not os.path.exists(full):
+            return f"{rel} missing"
+        if os.path.getsize(full) != size:
+            return f"{rel} has {os.path.getsize(full)} of its {size} bytes"
+        if _sha256_file(full) != sha:
+            return f"{rel} fails its checksum"
+    return None
+
+
+# ---------------------------------------------------------------------------------------------
+# Command-line runs
+# ---------------------------------------------------------------------------------------------
+def check_flags(args: Any, positive: Sequence[str] = (), non_negative: Sequence[str] = (),
+                unit_interval: Sequence[str] = ()) -> None:
+    """A one-line ValueError naming the first flag of `args` outside its range."""
+    for names, ok, what in ((positive, lambda v: v > 0, "be positive"), (non_negative, lambda v: v >= 0, "be >= 0"),
+                            (unit_interval, lambda v: 0 <= v <= 1, "lie in [0, 1]")):
+        for name in names:
+            if not ok(getattr(args, name)):
+                raise ValueError(f"--{name.replace('_', '-')} must {what}, got {getattr(args, name)}")
+
+
+def check_seeds_and_replay(args: Any) -> None:
+    """The checks rhpo_mjx and sacx_mjx share (their Args name these fields alike)."""
+    if args.batch_size > args.replay_size or args.num_envs > args.replay_size:
+        raise ValueError(f"--batch-size {args.batch_size} and --num-envs {args.num_envs} must not exceed "
+                         f"--replay-size {args.replay_size}")
+    if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
+        raise ValueError("--track logs one W&B run per process: use --num-seeds 1 with --track "
+                         "(TensorBoard gets every seed's logs either way)")
+    if args.track:
+        require_wandb()
+
+
+def require_wandb() -> None:
+    """Refuse --track before a run directory exists where W&B is not installed (an optional extra)."""
+    try:
+        import wandb  # noqa: F401
+    except ImportError:
+        raise ValueError("--track needs the wandb package: pip install -e \".[track]\" (or leave --track off; "
+                         "TensorBoard logs are written either way)") from None
+
+
+CHECKPOINT_EVERY_S = 600.0
+"""Default of every script's --checkpoint-every-s: a crash loses at most ~10 minutes (or one
+iteration, where an iteration is longer), whatever the machine's speed."""
+
+
+def checkpoint_due(iteration: int, every_iterations: int, seconds_since_last: float, every_seconds: float) -> bool:
+    """Whether to checkpoint after `iteration`: every `every_iterations` iterations, and also once
+    `every_seconds` of wall time have passed since the last checkpoint (0 turns either off)."""
+    return bool((every_iterations and iteration % every_iterations == 0)
+                or (every_seconds and seconds_since_last >= every_seconds))
+
+
+def no_checkpoint_message(run_dir: str, script: str) -> str:
+    """The one line for `--resume` of a run directory that holds no complete checkpoint."""
+    return (f"{run_dir} holds no complete checkpoint: the run stopped before it wrote its first one "
+            f"(--checkpoint-every / --checkpoint-every-s), so there is nothing to continue from; run the "
+            f"{script} command again without --resume (it starts a new run directory; {run_dir} can be deleted)")
+
+
+def keep_redrawing(bar, every_s: float = 10.0) -> Callable[[], None]:
+    """Redraws the tqdm `bar` every `every_s` seconds from a daemon thread, so that its elapsed time
+    moves while an iteration runs for minutes (a CPU) instead of looking hung; returns the function
+    that stops it. The compiled iteration releases the GIL, so the thread gets to run."""
+    import threading
+
+    stop = threading.Event()
+
+    def run() -> None:
+        while not stop.wait(every_s):
+            bar.refresh()
+
+    thread = threading.Thread(target=run, name="redraw-progress", daemon=True)
+    thread.start()
+
+    def halt() -> None:
+        stop.set()
+        thread.join()
+
+    return halt
+
+
+# Python loggers of libraries these scripts drive whose warnings a user can do nothing about:
+# orbax logs through absl (e.g. "Removing existing directory since it is not finalized" when a save
+# was cut off by a kill), and such lines used to land inside the progress bar.
+QUIET_LOGGERS = ("absl",)
+
+
+class _BelowErrorTo(logging.Filter):
+    """Lets ERROR and above through; writes the rest to a file (or drops them)."""
+
+    def __init__(self, path: str | None):
+        super().__init__()
+        self.path = path
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno >= logging.ERROR:
+            return True
+        if self.path:
+            with contextlib.suppress(OSError), open(self.path, "a") as f:
+                f.write(f"{record.levelname} {record.name} {record.getMessage()}\n")
+        return False
+
+
+def quiet_third_party(log_path: str | None = None) -> Callable[[], None]:
+    """Keeps warnings of `QUIET_LOGGERS` off the terminal (the progress bar) from now on: they go
+    to `log_path` (or nowhere); their errors still print. Returns the function that undoes it."""
+    flt = _BelowErrorTo(log_path)
+    loggers = [logging.getLogger(name) for name in QUIET_LOGGERS]
+    for lg in loggers:
+        lg.addFilter(flt)
+
+    def undo() -> None:
+        for lg in loggers:
+            lg.removeFilter(flt)
+
+    return undo
+
+
+# ---------------------------------------------------------------------------------------------
+# Offscreen rendering
+# ---------------------------------------------------------------------------------------------
+# What each MUJOCO_GL backend loads, and how a user gets it (the library is what a fresh machine lacks).
+_GL_NEEDS = {
+    "osmesa": "libOSMesa (Debian/Ubuntu: apt-get install libosmesa6)",
+    "egl": "libEGL and a GL driver (Debian/Ubuntu: apt-get install libegl1; NVIDIA: the driver's libEGL_nvidia)",
+    "glfw": "a display and libglfw (on a headless machine set MUJOCO_GL=osmesa or MUJOCO_GL=egl)",
+}
+
+
+@functools.lru_cache(maxsize=None)
+def offscreen_gl_problem(backend: str | None = None) -> str | None:
+    """None if MuJoCo can open a GL context with `backend` (default: $MUJOCO_GL, else glfw), else
+    one line naming the missing library and how to install it.
+
+    The context is made in a child process: a missing library fails there without the noise of a
+    half-built context's destructor, and a broken driver cannot take this process down with it.
+    """
+    import subprocess
+    import sys
+
+    backend = (backend or os.environ.get("MUJOCO_GL") or "glfw").lower()
+    code = ("import os, sys\ntry:\n    import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()\n"
+            "except Exception as e:\n    print(f'{type(e).__name__}: {e}', flush=True); os._exit(1)")
+    env = {**os.environ, "MUJOCO_GL": backend}
+    try:
+        r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    except subprocess.TimeoutExpired:
+        r = None
+    if r is not None and r.returncode == 0:
+        return None
+    lines = [] if r is None else [ln.strip() for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+    # "NullFunctionError: Attempt to call an undefined function OSMesaCreateContextExt: the library ..."
+    why = ": ".join(lines[0].split(": ")[:2])[:160] if lines else (
+        "timed out after 120 s" if r is None else f"exit status {r.returncode}")
+    needs = _GL_NEEDS.get(backend, f"a GL library for MUJOCO_GL={backend}")
+    return f"offscreen rendering is unavailable: MUJOCO_GL={backend} needs {needs} ({why})"
+
+
+def require_offscreen_gl() -> None:
+    """Fail before training, not after it, when the renderer that --capture-video needs is missing."""
+    problem = offscreen_gl_problem()
+    if problem:
+        raise ValueError(f"--capture-video: {problem}")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -106,7 +106,8 @@ class Args:
     """W&B entity (team)."""
     resume: Optional[str] = None
     """Run directory to continue exactly from its latest checkpoint. Its saved config is used;
-    only total_env_steps, checkpoint_every and track from this command line override it."""
+    only total_env_steps, checkpoint_every, checkpoint_every_s and track from this command line
+    override it."""
 
     # -- skills --
     bank: Optional[str] = None
@@ -225,9 +226,13 @@ class Args:
     action), or the mixture mean sum_c w_c mu_c (blends skills into actions none of them takes)."""
     checkpoint_every: int = 25
     """Iterations between full-state checkpoints (0: only at the end)."""
+    checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
+    """Also checkpoint after the first iteration that ends this many seconds after the last
+    checkpoint (or the start), so that a crash loses minutes on a slow machine too; 0: by
+    iterations only."""
 
 
-RUN_LENGTH_FLAGS = ("total_env_steps", "checkpoint_every", "track")
+RUN_LENGTH_FLAGS = ("total_env_steps", "checkpoint_every", "checkpoint_every_s", "track")
 # Fields that change nothing a jitted function computes (run bookkeeping, skill choice).
 _NOT_COMPUTATION = set(RUN_LENGTH_FLAGS) | {"exp_name", "seed", "run_root", "resume", "wandb_project_name",
                                              "wandb_entity", "bank", "phase", "early", "mid", "late",
@@ -237,26 +242,14 @@ _NOT_COMPUTATION = set(RUN_LENGTH_FLAGS) | {"exp_name", "seed", "run_root", "res
 
 def validate_args(args: Args) -> None:
     """One-line ValueError for settings that cannot run."""
-    for name in ["num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "max_samples_per_traj",
-                 "num_action_samples", "target_update_period", "eval_every", "eval_rollouts"]:
-        if getattr(args, name) <= 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ["samples_per_insert", "policy_lr", "critic_lr", "dual_lr", "epsilon", "epsilon_mean",
-                 "epsilon_stddev", "epsilon_categorical", "policy_init_scale"]:
-        if not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    common.check_flags(args, positive=[
+        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "max_samples_per_traj",
+        "num_action_samples", "target_update_period", "eval_every", "eval_rollouts", "samples_per_insert", "policy_lr",
+        "critic_lr", "dual_lr", "epsilon", "epsilon_mean", "epsilon_stddev", "epsilon_categorical", "policy_init_scale"],
+        non_negative=["checkpoint_every", "checkpoint_every_s"], unit_interval=["discount", "retrace_lambda"])
+    common.check_seeds_and_replay(args)
     if args.phase != "none" and args.num_skills <= 0:
         raise ValueError(f"--num-skills must be positive with --phase {args.phase}, got {args.num_skills}")
-    if not 0.0 <= args.discount <= 1.0 or not 0.0 <= args.retrace_lambda <= 1.0:
-        raise ValueError("--discount and --retrace-lambda must lie in [0, 1]")
-    if args.batch_size > args.replay_size or args.num_envs > args.replay_size:
-        raise ValueError(f"--batch-size {args.batch_size} and --num-envs {args.num_envs} must not exceed "
-                         f"--replay-size {args.replay_size}")
-    if args.checkpoint_every < 0:
-        raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
-    if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
-        raise ValueError("--track logs one W&B run per process: use --num-seeds 1 with --track "
-                         "(TensorBoard gets every seed's logs either way)")
     for phase in ("early", "mid", "late"):
         lo, hi = getattr(args, phase)
         if not 0 <= lo < hi:
@@ -865,6 +858,7 @@ def save_checkpoint(run_dir: str, step: int, ts: TrainState, meta: dict) -> None
         mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(leaves), meta=ocp.args.JsonSave(meta)),
                  force=True)
         mgr.wait_until_finished()
+    common.write_file_digests(os.path.join(run_dir, "checkpoints", str(step)))  # see selmo_mjx.save_checkpoint
 
 
 def restore_checkpoint(run_dir: str, template: TrainState) -> tuple[TrainState, dict]:
@@ -872,14 +866,18 @@ def restore_checkpoint(run_dir: str, template: TrainState) -> tuple[TrainState, 
     import orbax.checkpoint as ocp
 
     if not os.path.isdir(os.path.join(run_dir, "checkpoints")):
-        raise ValueError(f"no checkpoints in {run_dir}: pass a run directory that rhpo_mjx.py wrote")
+        raise ValueError(common.no_checkpoint_message(run_dir, "rhpo_mjx.py"))
     t_leaves, treedef = jax.tree.flatten(template)
     abstract = {f"{i:05d}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
                 for i, x in enumerate(t_leaves) if x.size}
     with _ckpt_manager(run_dir, create=False) as mgr:
         step = mgr.latest_step()
         if step is None:
-            raise ValueError(f"no complete checkpoint in {run_dir}/checkpoints")
+            raise ValueError(common.no_checkpoint_message(run_dir, "rhpo_mjx.py"))
+        problem = common.file_digest_problem(os.path.join(run_dir, "checkpoints", str(step)))
+        if problem:
+            raise ValueError(f"checkpoint {run_dir}/checkpoints/{step} is damaged ({problem}); "
+                             "delete that folder to fall back to the previous one")
         try:
             out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
                                                             meta=ocp.args.JsonRestore()))
@@ -1023,16 +1021,21 @@ def train(args: Args, progress: bool = True) -> str:
             w.add_scalar(f"eval/{args.task}_return_std", row["eval_return_std"], host["env_steps"])
         return float(np.mean(res[f"{args.task}_mean"]))
 
+    last_save = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
+
     def save(it):
         for i, run_dir in enumerate(run_dirs):
             meta = dict(host, episodes=host["episodes"][i], rows=host["rows"][i])
             save_checkpoint(run_dir, it, seed_state(ts, i, args.num_envs), meta)
+        last_save[0] = time.time()
 
     start_iteration = host["iteration"]
     bar = tqdm(total=total_iters * steps_per_iter * args.num_seeds,
                initial=min(host["iteration"], total_iters) * steps_per_iter * args.num_seeds,
                unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
     last_return = host["rows"][0][-1]["eval_return_mean"] if host["rows"][0] else None
+    stop_redrawing = common.keep_redrawing(bar) if progress else (lambda: None)
+    restore_logs = common.quiet_third_party(os.path.join(run_dirs[0], "third_party.log"))
     try:
         while host["iteration"] < total_iters:
             t_start = time.time()
@@ -1055,7 +1058,8 @@ def train(args: Args, progress: bool = True) -> str:
                 w.add_scalar("perf/iteration_s", dt, x)
             if it == 1 or it % args.eval_every == 0 or it == total_iters:
                 last_return = evaluate(ts)
-            if args.checkpoint_every and it % args.checkpoint_every == 0 and it < total_iters:
+            if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_save[0], args.checkpoint_every_s) \
+                    and it < total_iters:
                 save(it)
             bar.update(steps_per_iter * args.num_seeds)
             bar.set_postfix(sps=f"{steps_per_iter * args.num_seeds / dt:.0f}", ups=f"{updates / dt:.1f}",
@@ -1063,6 +1067,8 @@ def train(args: Args, progress: bool = True) -> str:
         if host["iteration"] != start_iteration or not resuming:
             save(host["iteration"])
     finally:
+        restore_logs()
+        stop_redrawing()
         bar.close()
         for w in writers:
             w.close()

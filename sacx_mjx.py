@@ -94,7 +94,7 @@ class Args:
     """W&B entity (team)."""
     resume: Optional[str] = None
     """A run directory to continue exactly from its checkpoint; its saved config is used, except
-    total_env_steps, track and resume, which come from this command line."""
+    total_env_steps, checkpoint_every_s, track and resume, which come from this command line."""
     # -- environment and intentions --------------------------------------------------------------
     env: str = "jaco"
     """Env name for envs.make."""
@@ -191,6 +191,10 @@ class Args:
     """Rollouts per evaluation, policy mean, full episodes."""
     checkpoint_every: int = 100
     """Iterations between checkpoints (full state incl. replay; 0: only at the end)."""
+    checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
+    """Also checkpoint after the first iteration that ends this many seconds after the last
+    checkpoint (or the start), so that a crash loses minutes on a slow machine too; 0: by
+    iterations only."""
 
 
 # ================================================================================================
@@ -517,6 +521,19 @@ def make_spec(args: Args, env) -> Spec:
     return Spec(env.observation_size, env.action_size, intentions, env.episode_length)
 
 
+def validate_args(args: Args) -> None:
+    """One-line ValueError for settings that cannot run (before anything is built or written)."""
+    common.check_flags(args, positive=[
+        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "schedule_period",
+        "samples_per_insert", "target_update_period", "num_action_samples", "epsilon", "epsilon_mean",
+        "epsilon_stddev", "policy_lr", "critic_lr", "dual_lr", "sacq_lr", "sacq_temperature", "init_scale",
+        "eval_every", "eval_episodes"],
+        non_negative=["episode_length", "learner_steps", "learning_starts", "checkpoint_every", "checkpoint_every_s",
+                      "min_scale"],
+        unit_interval=["discount", "retrace_lambda", "sacq_epsilon"])
+    common.check_seeds_and_replay(args)
+
+
 def learner_steps_per_iteration(args: Args) -> int:
     if args.learner_steps > 0:
         return args.learner_steps
@@ -658,6 +675,7 @@ def graph_key(args: Args) -> Args:
         total_env_steps=d.total_env_steps,
         eval_every=d.eval_every,
         checkpoint_every=d.checkpoint_every,
+        checkpoint_every_s=d.checkpoint_every_s,
     )
 
 
@@ -678,8 +696,10 @@ def save_checkpoint(run_dir, state, meta):
 
 def _read_checkpoint(run_dir):
     path = os.path.join(run_dir, CHECKPOINT)
+    if not os.path.exists(path) and os.path.exists(os.path.join(run_dir, "config.json")):
+        raise FileNotFoundError(common.no_checkpoint_message(run_dir, "sacx_mjx.py"))
     if not os.path.exists(path):
-        raise FileNotFoundError(f"no checkpoint at {path}")
+        raise FileNotFoundError(f"no checkpoint at {path}: pass a run directory that sacx_mjx.py wrote")
     try:
         with open(path, "rb") as f:
             return path, flax.serialization.msgpack_restore(f.read())
@@ -725,22 +745,17 @@ def train(args: Args) -> str:
 
     if args.resume:
         meta = load_meta(args.resume)
-        args = dataclasses.replace(args_from_config(meta["args"]), total_env_steps=args.total_env_steps, track=args.track, resume=args.resume)
+        args = dataclasses.replace(args_from_config(meta["args"]), total_env_steps=args.total_env_steps,
+                                   checkpoint_every_s=args.checkpoint_every_s, track=args.track, resume=args.resume)
         run_dirs = [args.resume]
     else:
         stamp = int(time.time())
         run_dirs = [os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{args.seed + i}__{stamp}")
                     for i in range(args.num_seeds)]
         meta = None
-    if args.traj_len < 1 or args.schedule_period < 1 or args.num_envs > args.replay_size:
-        raise ValueError("need traj_len >= 1, schedule_period >= 1 and num_envs <= replay_size")
-    if args.checkpoint_every < 0:
-        raise ValueError(f"--checkpoint-every must be >= 0 (0: only at the end), got {args.checkpoint_every}")
-    if args.num_seeds < 1:
-        raise ValueError(f"--num-seeds must be positive, got {args.num_seeds}")
-    if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
-        raise ValueError("--track logs one W&B run per process: use --num-seeds 1 with --track "
-                         "(TensorBoard gets every seed's logs either way)")
+    validate_args(args)
+    fns = build(graph_key(args))  # unknown env or task -> ValueError, before a run directory is made
+    spec, k = fns["spec"], fns["learner_steps"]
     if not args.resume:  # only once the flags are known to be good
         for run_dir in run_dirs:
             if os.path.exists(run_dir):
@@ -749,9 +764,6 @@ def train(args: Args) -> str:
             os.makedirs(run_dir)
     # Each seed as a run of its own: the config its directory records (and a resume of it reads).
     seed_args = [dataclasses.replace(args, seed=args.seed + i, num_seeds=1) for i in range(args.num_seeds)]
-
-    fns = build(graph_key(args))
-    spec, k = fns["spec"], fns["learner_steps"]
     steps_per_iter = args.num_envs * args.traj_len  # per seed
     total_iters = math.ceil(args.total_env_steps / steps_per_iter)
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
@@ -780,6 +792,8 @@ def train(args: Args) -> str:
             w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
                 f"|{k_}|{v}|" for k_, v in dataclasses.asdict(a).items()) + together)
 
+    last_save = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
+
     def checkpoint():
         for i, (run_dir, a) in enumerate(zip(run_dirs, seed_args)):
             save_checkpoint(
@@ -797,6 +811,7 @@ def train(args: Args) -> str:
                     "intentions": list(spec.intentions),
                 },
             )
+        last_save[0] = time.time()
 
     for run_dir in run_dirs:
         print(f"run {run_dir}: intentions {spec.intentions}", file=sys.stderr)
@@ -806,6 +821,8 @@ def train(args: Args) -> str:
     bar = tqdm(total=total_iters * steps_per_iter * args.num_seeds, initial=it * steps_per_iter * args.num_seeds,
                unit="step", dynamic_ncols=True)
     learner_names = ("q/", "retrace", "rho/", "critic", "policy", "mpo/", "losses/")
+    stop_redrawing = common.keep_redrawing(bar)
+    restore_logs = common.quiet_third_party(os.path.join(run_dirs[0], "third_party.log"))
     while it < total_iters:
         t0 = time.time()
         replay_after = min((it + 1) * args.num_envs, args.replay_size)
@@ -846,8 +863,11 @@ def train(args: Args) -> str:
                 common.write_learning_curve_csv(os.path.join(run_dir, common.LEARNING_CURVE_CSV), rows[i])
                 w.add_scalar(f"eval/{args.task}_return_std", row["eval_return_std"], env_steps)
             last_eval = env_steps
-        if (args.checkpoint_every and it % args.checkpoint_every == 0) or it == total_iters:
+        if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_save[0], args.checkpoint_every_s) \
+                or it == total_iters:
             checkpoint()
+    restore_logs()
+    stop_redrawing()
     bar.close()
     for w in writers:
         w.close()

@@ -92,8 +92,8 @@ class Args:
     """Folder that holds run directories `{env}__{exp_name}__{seed}__{time}`."""
     resume: Optional[str] = None
     """Run directory to continue exactly from its latest checkpoint. The run's saved config is
-    used; only run-length flags given here (total_episodes, max_iterations, checkpoint_every,
-    track) override it."""
+    used; only run-length flags given here (total_episodes, max_iterations, stop_after_s,
+    checkpoint_every, checkpoint_every_s, track) override it."""
 
     # -- run length --
     total_episodes: int = 100_000
@@ -207,6 +207,10 @@ class Args:
     checkpoint_every: int = 50
     """Iterations between full-state checkpoints (0: only at the end). A paper-size checkpoint
     holds both replays (~2.5 GB for OP3); the two newest are kept."""
+    checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
+    """Also checkpoint after the first iteration that ends this many seconds after the last
+    checkpoint (or the start), so that a crash loses minutes on a slow machine too (50 iterations
+    are ~70 s on a GPU, ~12 h on 2 CPU cores); 0: by iterations only."""
 
     # -- emergence timelines and videos (paper Figs 3, 4) --
     evaluate: Optional[str] = None
@@ -233,7 +237,7 @@ class Args:
 
 
 # Flags of `Args` a resumed run may change without changing the computation.
-RUN_LENGTH_FLAGS = ("total_episodes", "max_iterations", "stop_after_s", "checkpoint_every", "track")
+RUN_LENGTH_FLAGS = ("total_episodes", "max_iterations", "stop_after_s", "checkpoint_every", "checkpoint_every_s", "track")
 # Flags that change what is evaluated or filmed, never the training computation.
 EVAL_FLAGS = ("evaluate", "evaluate_at_end", "eval_rollouts", "eval_snapshot_chunk", "eval_every_snapshots",
               "capture_video", "video_at_episodes", "video_best_on")
@@ -249,7 +253,8 @@ def validate_args(args: Args) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.eval_rollouts <= 0:
         raise ValueError(f"--eval-rollouts must be positive, got {args.eval_rollouts}")
-    for name in ["max_iterations", "checkpoint_every", "stop_after_s", "eval_snapshot_chunk", "eval_every_snapshots"]:
+    for name in ["max_iterations", "checkpoint_every", "checkpoint_every_s", "stop_after_s", "eval_snapshot_chunk",
+                 "eval_every_snapshots"]:
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     for name in ["samples_per_insert", "model_lr", "policy_lr", "critic_lr", "dual_lr", "eta_r",
@@ -1176,7 +1181,13 @@ def bank_append(path: str, stacked_params, episodes: Sequence[int], wall_times: 
 
 
 def bank_truncate(path: str, num_snapshots: int) -> None:
-    """Keep only the first `num_snapshots` snapshots (chunk granularity; used on resume)."""
+    """Keep only the first `num_snapshots` snapshots (chunk granularity; used on resume).
+
+    The kept chunks are checked against their checksums first (a damaged bank is refused before
+    any training would append to it), and afterwards the chunk and temporary files the manifest
+    no longer lists are deleted: the snapshots taken after the checkpoint, and a chunk written
+    just before a kill that never got into the manifest.
+    """
     manifest = _read_manifest(path)
     kept, total = [], 0
     for c in manifest["chunks"]:
@@ -1186,8 +1197,29 @@ def bank_truncate(path: str, num_snapshots: int) -> None:
         total += len(c["episodes"])
     if total != num_snapshots:
         raise BankError(f"bank {path} cannot be cut at {num_snapshots} snapshots (chunk boundary)")
+    for c in kept:
+        _chunk_bytes(path, c)
     manifest["chunks"] = kept
     common.atomic_write_bytes(os.path.join(path, _MANIFEST), json.dumps(manifest).encode())
+    listed = {c["file"] for c in kept}
+    for name in os.listdir(path):  # only names this module writes: chunk_*.msgpack and their temporaries
+        ours = (name.startswith("chunk_") and name.endswith(".msgpack")) or name.startswith((".chunk_", f".{_MANIFEST}."))
+        if ours and name not in listed:
+            os.remove(os.path.join(path, name))
+
+
+def _chunk_bytes(path: str, c: dict) -> bytes:
+    """The bytes of the manifest's chunk entry `c`; a one-line BankError if missing or damaged."""
+    try:
+        with open(os.path.join(path, c["file"]), "rb") as f:
+            data = f.read()
+    except OSError:
+        raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} missing); "
+                        "restore it from an intact copy or re-export") from None
+    if len(data) != c["bytes"] or hashlib.sha256(data).hexdigest() != c["sha256"]:
+        raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} fails its checksum); "
+                        "restore it from an intact copy or re-export")
+    return data
 
 
 def bank_size(path: str) -> int:
@@ -1204,17 +1236,7 @@ def load_bank(path: str, expected_env: Optional[str] = None) -> Bank:
                         f"pass a bank trained on {expected_env}")
     chunks, structure = [], None
     for c in manifest["chunks"]:
-        cpath = os.path.join(path, c["file"])
-        try:
-            with open(cpath, "rb") as f:
-                data = f.read()
-        except OSError:
-            raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} missing); "
-                            "restore it from an intact copy or re-export") from None
-        if len(data) != c["bytes"] or hashlib.sha256(data).hexdigest() != c["sha256"]:
-            raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} fails its checksum); "
-                            "restore it from an intact copy or re-export")
-        tree = serialization.msgpack_restore(data)
+        tree = serialization.msgpack_restore(_chunk_bytes(path, c))
         shapes = jax.tree.map(lambda x: x.shape[1:], tree)
         if structure is None:
             structure = shapes
@@ -1310,6 +1332,10 @@ def save_checkpoint(run_dir: str, step: int, ts: TrainState, meta: dict) -> None
     with _ckpt_manager(run_dir, create=True) as mgr:
         mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(leaves), meta=ocp.args.JsonSave(meta)), force=True)
         mgr.wait_until_finished()
+    # Every file's sha256, so that restore refuses a damaged checkpoint before orbax reads it: a
+    # failed orbax read raises one error but leaves thousands of lines of asyncio/TensorStore
+    # tracebacks on the terminal as the rest of its reads fail after it.
+    common.write_file_digests(os.path.join(run_dir, "checkpoints", str(step)))
 
 
 def restore_checkpoint(run_dir: str, template: TrainState) -> tuple[TrainState, dict]:
@@ -1317,14 +1343,18 @@ def restore_checkpoint(run_dir: str, template: TrainState) -> tuple[TrainState, 
     import orbax.checkpoint as ocp
 
     if not os.path.isdir(os.path.join(run_dir, "checkpoints")):
-        raise CheckpointError(f"no checkpoints in {run_dir}: pass a run directory that selmo_mjx.py wrote")
+        raise CheckpointError(common.no_checkpoint_message(run_dir, "selmo_mjx.py"))
     t_leaves, treedef = jax.tree.flatten(template)
     abstract = {f"{i:05d}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
                 for i, x in enumerate(t_leaves) if x.size}
     with _ckpt_manager(run_dir, create=False) as mgr:
         step = mgr.latest_step()
         if step is None:
-            raise CheckpointError(f"no complete checkpoint in {run_dir}/checkpoints: start a new run")
+            raise CheckpointError(common.no_checkpoint_message(run_dir, "selmo_mjx.py"))
+        problem = common.file_digest_problem(os.path.join(run_dir, "checkpoints", str(step)))
+        if problem:
+            raise CheckpointError(f"checkpoint {run_dir}/checkpoints/{step} is damaged ({problem}); "
+                                  "delete that folder to fall back to the previous one")
         try:
             out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
         except Exception as e:  # orbax/tensorstore raise many types; all mean the same to a user
@@ -1430,6 +1460,59 @@ def write_videos(run_dir: str, env, bank: "Bank", results: dict, args: Args) -> 
     return paths
 
 
+# What an iteration costs on a 2-core CPU (jaxlib 0.10.2), measured:
+#  - OP3 at the default size (1024 envs x 50 steps, 512 + 512 updates of B = 64 x T = 50), the
+#    README's 2026-12-17 run: 15 min 40 s for the first iteration (940 s), after a 79 s compile.
+#  - OP3's collect alone, 2026-12-18: 64 envs x 50 steps with 1 + 1 updates (--samples-per-insert 1)
+#    took 8.0-10.1 s per iteration, ~400 env steps/s, with another test run on the same 2 cores.
+#  - JACO's env alone (BENCHMARKS.md, bench_envs at 32 envs, 2026-12-17): ~480 control steps/s.
+# The learner's share is the rest of the 940 s: (940 - 51,200 / 400) / 1024 = 0.793 s per update
+# of 64 x 50 transitions. A size is scaled from these by its env steps and by its updates x B x T;
+# JACO's learner takes OP3's update cost (its networks differ only in input and output widths).
+# Check, 2026-12-18: the OP3 quick look below scales to 59 s per iteration and measured 81-86 s
+# per iteration while another test run shared the 2 cores (load average 3.4).
+CPU_ENV_STEPS_PER_S = {"op3": 400.0, "jaco": 480.0}
+CPU_UPDATE_S = 0.793  # one model or policy update of 64 trajectories x 50 steps
+CPU_MEASURED_CORES = 2
+# A run small enough to watch on a CPU; JACO at 32 envs, below the size that hangs (README, Known problem).
+QUICK_LOOK = dict(num_envs=64, total_episodes=2000, model_replay_size=4096, policy_replay_size=4096)
+QUICK_LOOK_ENVS = {"jaco": 32}
+
+
+def cpu_iteration_s(env_name: str, num_envs: int, traj_len: int, updates: int, batch_size: int) -> float:
+    """Seconds per iteration on 2 CPU cores, scaled from the measurements above."""
+    env_s = num_envs * traj_len / CPU_ENV_STEPS_PER_S.get(env_name, CPU_ENV_STEPS_PER_S["op3"])
+    return env_s + updates * (batch_size / 64) * (traj_len / 50) * CPU_UPDATE_S
+
+
+def _duration(s: float) -> str:
+    s = round(s)
+    if s < 90:
+        return f"{s:.0f} s"
+    if s < 5400:
+        return f"{s // 60:.0f} min {s % 60:.0f} s"
+    return f"{s / 3600:.1f} h" if s < 172800 else f"{s / 86400:.1f} days"
+
+
+def cpu_expectation(args: Args, episode_length: int, k_model: int, k_policy: int) -> str:
+    """Two lines, printed before compiling on a CPU: what an iteration and the run will take, and
+    the flags of a quick look."""
+    it_s = cpu_iteration_s(args.env, args.num_envs, args.traj_len, k_model + k_policy, args.batch_size)
+    iterations = math.ceil(args.total_episodes * episode_length / (args.num_envs * args.traj_len))
+    quick = {**QUICK_LOOK, "num_envs": QUICK_LOOK_ENVS.get(args.env, QUICK_LOOK["num_envs"])}
+    q = Args(env=args.env, **quick)
+    quick_s = cpu_iteration_s(q.env, q.num_envs, q.traj_len, sum(learner_steps(q)), q.batch_size)
+    flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in quick.items())
+    hang = ("; JACO above 32 envs has hung on 2 cores (README, Known problem)"
+            if args.env == "jaco" and args.num_envs > 32 else "")
+    return (f"CPU ({os.cpu_count()} cores): an iteration of this size takes about {_duration(it_s)} on "
+            f"{CPU_MEASURED_CORES} cores (measured at the default size, scaled), the episode count moves when one "
+            f"ends, and this run needs up to {iterations} iterations ({_duration(iterations * it_s)}) once episodes "
+            f"are full length{hang}.\n"
+            f"For a quick look on a CPU: python selmo_mjx.py --env {args.env} {flags} "
+            f"(about {_duration(quick_s)} per iteration)")
+
+
 def train(args: Args, progress: bool = True) -> str:
     """Run (or resume) a SelMo experiment; returns the run directory."""
     from tensorboardX import SummaryWriter
@@ -1475,6 +1558,8 @@ def train(args: Args, progress: bool = True) -> str:
     if progress:  # compiling takes ~1 min on a GPU and several on a CPU: say so before the wait
         print(f"run directory: {run_dir}\ncompiling one iteration ({args.num_envs} actors x {args.traj_len} steps, "
               f"{k_model} model + {k_policy} policy steps) on {jax.devices()[0].device_kind} ...", flush=True)
+        if jax.default_backend() == "cpu":  # an iteration is minutes here: say how many before the first
+            print(cpu_expectation(args, env.episode_length, k_model, k_policy), flush=True)
     t0 = time.time()
     iteration_fn = learner.iteration.lower(ts).compile()  # compile once, outside the timed loop
     writer.add_scalar("perf/compile_s", time.time() - t0, host["iteration"])
@@ -1493,10 +1578,17 @@ def train(args: Args, progress: bool = True) -> str:
                 writer.add_scalar(f"timeline/{t}_return", float(res[f"{t}_mean"][0]), host["episodes"])
             writer.add_scalar("timeline/episode_length", float(res["length_mean"][0]), host["episodes"])
 
+    last_checkpoint = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
+
     def checkpoint(ts):
         save_checkpoint(run_dir, host["iteration"], ts, host)
+        last_checkpoint[0] = time.time()
 
+    # The bar shows at once what runs until the first iteration reports (minutes on a CPU).
+    bar = tqdm(total=args.total_episodes, initial=min(host["episodes"], args.total_episodes), unit="ep",
+               disable=not progress, dynamic_ncols=True)
     if host["last_snapshot_episodes"] < 0:
+        bar.set_postfix_str("evaluating the initial policy" if args.eval_every_snapshots else "saving the initial policy")
         snapshot(ts)  # the initial policy: episode 0 of every emergence timeline
 
     t_invocation = time.time()
@@ -1506,8 +1598,9 @@ def train(args: Args, progress: bool = True) -> str:
                 or 0 < args.stop_after_s <= time.time() - t_invocation)
 
     start_iteration, wall_time_before = host["iteration"], host["wall_time"]
-    bar = tqdm(total=args.total_episodes, initial=min(host["episodes"], args.total_episodes), unit="ep",
-               disable=not progress, dynamic_ncols=True)
+    bar.set_postfix_str(f"iteration {host['iteration'] + 1} running")
+    stop_redrawing = common.keep_redrawing(bar) if progress else (lambda: None)
+    restore_logs = common.quiet_third_party(os.path.join(run_dir, "third_party.log"))
     try:
         while not done():
             t_start = time.time()
@@ -1533,7 +1626,8 @@ def train(args: Args, progress: bool = True) -> str:
             writer.add_scalar("perf/iteration_s", dt, it)
             if host["episodes"] // args.snapshot_every_episodes > max(host["last_snapshot_episodes"], 0) // args.snapshot_every_episodes:
                 snapshot(ts)
-            if args.checkpoint_every and it % args.checkpoint_every == 0 and not done():
+            if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_checkpoint[0],
+                                     args.checkpoint_every_s) and not done():
                 checkpoint(ts)
             bar.update(min(host["episodes"], args.total_episodes) - bar.n)
             # tqdm's ETA assumes this iteration's episode count, far too many while OP3 still falls;
@@ -1548,6 +1642,8 @@ def train(args: Args, progress: bool = True) -> str:
         if host["iteration"] != start_iteration or not resuming:
             checkpoint(ts)
     finally:
+        restore_logs()
+        stop_redrawing()
         bar.close()
         writer.close()
         if args.track:
@@ -1569,6 +1665,9 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     try:
         if args.capture_video:
             common.require_video_writer()
+            common.require_offscreen_gl()
+        if args.track:
+            common.require_wandb()
         if args.evaluate is not None:
             validate_args(args)
             evaluate_run(args.evaluate, args)

@@ -185,7 +185,7 @@ def test_op3_masking_matches_a_recorded_rollout(op3, bank, full):
 
 
 @pytest.fixture(scope="module")
-def frames(op3, bank):
+def frames(op3, bank, offscreen_gl):
     return common.rollout_frames(
         op3, linear_policy, common.take_snapshot(bank, 1), jax.random.fold_in(KEY, 0), height=48, width=64, until_done=False
     )
@@ -208,7 +208,17 @@ def test_video_decodes_to_frame_count(op3, bank, frames, full, tmp_path):
     assert len(short) == full["lengths"][1, 0] + 1
 
 
-def test_montage_and_gif(frames, tmp_path):
+def test_offscreen_gl_problem_is_one_line_that_says_what_to_install():
+    line = common.offscreen_gl_problem("no_such_gl")
+    assert line.startswith("offscreen rendering is unavailable: MUJOCO_GL=no_such_gl") and "\n" not in line
+    assert "invalid value for environment variable MUJOCO_GL" in line  # the child's own error
+    osmesa = common.offscreen_gl_problem("osmesa")  # None where OSMesa is installed (CI)
+    assert osmesa is None or ("libOSMesa" in osmesa and "apt-get install libosmesa6" in osmesa and "\n" not in osmesa)
+
+
+def test_montage_and_gif(tmp_path):
+    # Made-up frames: tiling and writing need no renderer, so this runs where OSMesa is missing too.
+    frames = [np.random.default_rng(i).integers(0, 256, (48, 64, 3), dtype=np.uint8) for i in range(9)]
     tiles = common.montage([frames, frames[:3]], ["episode 100", "episode 200"])
     assert len(tiles) == len(frames) and tiles[0].shape == (48, 128, 3)
     np.testing.assert_array_equal(tiles[-1][30:, 64:], frames[2][30:])  # the short one holds its last frame
@@ -337,3 +347,94 @@ def test_atomic_writes(tmp_path):
     np.testing.assert_array_equal(np.load(tmp_path / "arr.npy"), np.arange(3))
     common.atomic_write_text(path, "new")
     assert path.read_text() == "new"
+
+
+# -- command-line runs -------------------------------------------------------------------------
+def test_track_without_wandb_is_refused_in_one_line_before_a_run_dir_is_made(tmp_path, monkeypatch):
+    import sys
+
+    import rhpo_mjx
+    import sacx_mjx
+    import selmo_mjx
+
+    monkeypatch.setitem(sys.modules, "wandb", None)  # as if not installed: import raises
+    for main, argv in [(selmo_mjx.main, []), (rhpo_mjx.main, ["--phase", "none"]), (sacx_mjx.main, [])]:
+        with pytest.raises(SystemExit, match=r'--track needs the wandb package: pip install -e "\.\[track\]"') as e:
+            main(["--track", "--run-root", str(tmp_path), *argv])
+        assert "\n" not in str(e.value)
+    assert os.listdir(tmp_path) == []
+
+
+def test_checkpoint_due_by_iterations_or_wall_time():
+    assert common.checkpoint_due(50, 50, 1.0, 600.0) and not common.checkpoint_due(49, 50, 1.0, 600.0)
+    assert common.checkpoint_due(49, 50, 600.0, 600.0)  # wall time alone
+    assert not common.checkpoint_due(49, 50, 10_000.0, 0.0)  # 0 turns the clock off ...
+    assert not common.checkpoint_due(7, 0, 1.0, 600.0) and common.checkpoint_due(7, 0, 601.0, 600.0)  # ... and iterations
+
+
+def test_file_digests_find_a_truncated_changed_or_missing_file(tmp_path):
+    folder = tmp_path / "ckpt"
+    (folder / "state" / "d").mkdir(parents=True)
+    (folder / "state" / "d" / "a").write_bytes(b"x" * 1000)
+    (folder / "meta").write_text("{}")
+    assert common.file_digest_problem(folder) is None  # no list (a checkpoint from before): nothing to check
+    common.write_file_digests(folder)
+    assert common.file_digest_problem(folder) is None
+    os.truncate(folder / "state" / "d" / "a", 500)
+    assert common.file_digest_problem(folder) == os.path.join("state", "d", "a") + " has 500 of its 1000 bytes"
+    (folder / "state" / "d" / "a").write_bytes(b"y" * 1000)
+    assert common.file_digest_problem(folder).endswith("fails its checksum")
+    os.remove(folder / "meta")
+    common.write_file_digests(folder)
+    (folder / "state" / "d" / "a").unlink()
+    assert common.file_digest_problem(folder) == os.path.join("state", "d", "a") + " missing"
+
+
+def test_quiet_third_party_moves_warnings_to_a_file_and_keeps_errors(tmp_path):
+    import logging
+
+    seen = []
+    handler = logging.Handler()
+    handler.emit = lambda record: seen.append(record.getMessage())
+    absl = logging.getLogger("absl")
+    absl.addHandler(handler)
+    try:
+        undo = common.quiet_third_party(str(tmp_path / "third_party.log"))
+        absl.warning("Removing existing directory since it is not finalized.")
+        absl.error("a real error")
+        undo()
+        absl.warning("after")
+    finally:
+        absl.removeHandler(handler)
+    assert seen == ["a real error", "after"]
+    assert (tmp_path / "third_party.log").read_text() == "WARNING absl Removing existing directory since it is not finalized.\n"
+
+
+def test_keep_redrawing_refreshes_until_stopped():
+    import time
+
+    class Bar:
+        refreshes = 0
+
+        def refresh(self):
+            self.refreshes += 1
+
+    bar = Bar()
+    stop = common.keep_redrawing(bar, every_s=0.01)
+    time.sleep(0.2)
+    stop()
+    count = bar.refreshes
+    time.sleep(0.05)
+    assert count >= 3 and bar.refreshes == count
+
+
+def test_importing_the_scripts_prints_nothing():
+    """MJX's 'Failed to import warp' lines (its optional GPU backend) stay off a user's terminal."""
+    import subprocess
+    import sys
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, "-c", "import selmo_mjx, rhpo_mjx, sacx_mjx"], cwd=repo, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout == "" and "warp" not in r.stderr, (r.stdout, r.stderr[-2000:])

@@ -206,10 +206,19 @@ def test_wrong_env_and_damaged_bank_refused(tmp_path, capsys):
 
 def test_bad_seed_counts_refused_before_a_run_dir_is_made(tmp_path):
     for argv, match in [(["--num-seeds", "0"], "--num-seeds must be positive"),
-                        (["--num-seeds", "2", "--track"], "use --num-seeds 1 with --track")]:
+                        (["--num-seeds", "2", "--track"], "use --num-seeds 1 with --track"),
+                        (["--checkpoint-every-s", "-5"], "--checkpoint-every-s must be >= 0, got -5.0")]:
         with pytest.raises(SystemExit, match=match):
             rh.main(["--phase", "none", "--run-root", str(tmp_path), *argv])
     assert os.listdir(tmp_path) == []
+
+
+def test_resume_of_a_run_without_a_checkpoint_says_what_happened(tmp_path):
+    for stage in ("no folder", "an unfinished save"):
+        with pytest.raises(ValueError, match="holds no complete checkpoint: the run stopped before it wrote its first "
+                                             "one .* run the rhpo_mjx.py command again without --resume"):
+            rh.restore_checkpoint(str(tmp_path), None)
+        (tmp_path / "checkpoints" / "25.orbax-checkpoint-tmp-1").mkdir(parents=True, exist_ok=True)
 
 
 # -- JACO smoke run and resume ------------------------------------------------------------------------

@@ -4,8 +4,10 @@ Every test that runs the env uses the ONE tiny config `TINY` so that the iterati
 (the OP3 step alone takes 1-2 min to compile on a small CPU); `selmo_mjx.get_learner` reuses it.
 """
 
+import contextlib
 import dataclasses
 import glob
+import io
 import json
 import os
 import shutil
@@ -389,13 +391,26 @@ def _final_state(run_dir, learner):
     return S.restore_checkpoint(run_dir, learner.init(jax.random.PRNGKey(0)))
 
 
-def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, tmp_path):
-    args, env, learner = tiny
+@pytest.fixture(scope="module")
+def runs(tiny, tmp_path_factory):
+    """(full, part, printed): 4 iterations uninterrupted, 2 then resumed to 4 (the tests below
+    read them), and what the full run printed to the terminal."""
+    tmp_path = tmp_path_factory.mktemp("runs")
     # The full run also evaluates every 2nd snapshot during training (one compiled evaluator).
-    full = S.train(tiny_args(tmp_path, exp_name="full", max_iterations=4, eval_every_snapshots=2), progress=False)
-    part = S.train(tiny_args(tmp_path, exp_name="part", max_iterations=2), progress=False)
-    assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == ["2"]
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        full = S.train(tiny_args(tmp_path, exp_name="full", max_iterations=4, eval_every_snapshots=2))
+    # The part checkpoints by wall time only (every iteration here): 1, then 2 at its end.
+    part = S.train(tiny_args(tmp_path, exp_name="part", max_iterations=2, checkpoint_every=0, checkpoint_every_s=1e-9),
+                   progress=False)
+    assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == ["1", "2"]
     S.train(S.Args(resume=part, max_iterations=4), progress=False)
+    return full, part, out.getvalue() + err.getvalue()
+
+
+def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
+    args, env, learner = tiny
+    full, part, _ = runs
 
     # Smoke: checkpoint, TensorBoard scalars, a bank whose snapshots run under vmap.
     tags = set(common.read_scalars(full))
@@ -422,11 +437,8 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, tmp_path):
     for a, b in zip(jax.tree.leaves(bank_part.params), jax.tree.leaves(bank.params)):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
 
-    # --evaluate: every snapshot on every task into timeline.csv/png; a video of one snapshot.
-    import imageio.v3 as iio
-
-    S.main(["--evaluate", full, "--eval-rollouts", "2", "--eval-snapshot-chunk", "1", "--capture-video",
-            "--video-at-episodes", "0"])
+    # --evaluate: every snapshot on every task into timeline.csv/png.
+    S.main(["--evaluate", full, "--eval-rollouts", "2", "--eval-snapshot-chunk", "1"])
     episodes, results = common.read_timeline_csv(os.path.join(full, common.TIMELINE_CSV))
     np.testing.assert_array_equal(episodes, bank.episodes)
     second = jax.tree.map(lambda x: x[1:2], bank.params)  # snapshot 1 alone, same protocol
@@ -436,9 +448,6 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, tmp_path):
         np.testing.assert_allclose(results[f"{t}_mean"][1], alone[f"{t}_mean"][0], rtol=1e-5, atol=1e-6)
     assert np.all((results["length_mean"] >= 1) & (results["length_mean"] <= args.episode_length))
     assert os.path.getsize(os.path.join(full, common.TIMELINE_PNG)) > 0
-    video = os.path.join(full, "videos", "snapshot_0000_episode_0.mp4")
-    frames = iio.imread(video)
-    assert frames.ndim == 4 and 2 <= frames.shape[0] <= args.episode_length + 1
 
     # A damaged checkpoint is refused with one clear line (and through the CLI as SystemExit).
     data_files = sorted(glob.glob(os.path.join(part, "checkpoints", "4", "state", "**", "d", "*"), recursive=True),
@@ -449,6 +458,90 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, tmp_path):
         _final_state(part, learner)
     with pytest.raises(SystemExit, match="damaged"):
         S.main(["--resume", part])
+
+
+def test_evaluate_films_a_snapshot(tiny, runs, offscreen_gl):
+    import imageio.v3 as iio
+
+    args, _, _ = tiny
+    full, _, _ = runs
+    S.main(["--evaluate", full, "--eval-rollouts", "2", "--eval-snapshot-chunk", "1", "--capture-video",
+            "--video-at-episodes", "0"])
+    frames = iio.imread(os.path.join(full, "videos", "snapshot_0000_episode_0.mp4"))
+    assert frames.ndim == 4 and 2 <= frames.shape[0] <= args.episode_length + 1
+
+
+def test_a_cpu_run_says_what_to_expect_at_once(runs):
+    _, _, printed = runs
+    if jax.default_backend() == "cpu":
+        assert "CPU (" in printed and "an iteration of this size takes about" in printed
+        assert "For a quick look on a CPU: python selmo_mjx.py --env op3 --num-envs 64 --total-episodes 2000" in printed
+    assert "iteration 1 running" in printed  # the bar says so before the first iteration reports
+    # The default size is the measured one: 15 min 40 s per iteration on 2 cores.
+    line = S.cpu_expectation(S.Args(), 200, *S.learner_steps(S.Args()))
+    assert "about 15 min 40 s on 2 cores" in line and "up to 391 iterations" in line and len(line.splitlines()) == 2
+    assert "hung on 2 cores" in S.cpu_expectation(S.Args(env="jaco"), 400, 512, 512)
+
+
+def test_resume_checks_the_bank_and_removes_what_a_kill_left(runs, tmp_path):
+    full, _, _ = runs
+    run = str(tmp_path / "run")
+    shutil.copytree(full, run)
+    bank = os.path.join(run, "bank")
+    files = [c["file"] for c in json.load(open(os.path.join(bank, "manifest.json")))["chunks"]]
+    assert len(files) >= 3
+    # A kill leaves a chunk written just before it that never reached the manifest, and temporaries.
+    leftovers = ["chunk_999999_1_1.msgpack", ".chunk_999999_1_1.msgpack.x1.tmp.msgpack", ".manifest.json.x2.tmp.json"]
+    for name in leftovers:
+        with open(os.path.join(bank, name), "wb") as f:
+            f.write(b"partial")
+    with open(os.path.join(bank, "notes.txt"), "w") as f:
+        f.write("not the bank's: kept")
+    S.bank_truncate(bank, len(files) - 1)  # as a resume from a checkpoint before the last snapshot does
+    assert sorted(os.listdir(bank)) == sorted(files[:-1] + ["manifest.json", "notes.txt"])
+    assert len(S.load_bank(bank)) == len(files) - 1
+
+    # A damaged chunk that the resume keeps: one line, before any training, nothing changed.
+    run = str(tmp_path / "damaged")
+    shutil.copytree(full, run)
+    bank = os.path.join(run, "bank")
+    chunk = os.path.join(bank, files[1])
+    os.truncate(chunk, os.path.getsize(chunk) - 10)
+    before = {p: os.path.getmtime(p) for p in glob.glob(os.path.join(run, "**"), recursive=True)}
+    with pytest.raises(SystemExit, match=r"snapshot bank .* is damaged \(chunk .* fails its checksum\)") as e:
+        S.main(["--resume", run, "--max-iterations", "6"])
+    assert "\n" not in str(e.value)
+    assert {p: os.path.getmtime(p) for p in glob.glob(os.path.join(run, "**"), recursive=True)} == before
+
+
+def test_resume_of_a_run_without_a_checkpoint_says_what_happened(runs, tmp_path):
+    full, _, _ = runs
+    run = tmp_path / "stopped_early"
+    run.mkdir()
+    shutil.copy(os.path.join(full, "config.json"), run)  # what a run killed before its first checkpoint has
+    for stage in ("no folder", "an unfinished save"):
+        with pytest.raises(SystemExit, match="holds no complete checkpoint: the run stopped before it wrote its first "
+                                             "one .* run the selmo_mjx.py command again without --resume"):
+            S.main(["--resume", str(run)])
+        (run / "checkpoints" / "2.orbax-checkpoint-tmp-1").mkdir(parents=True, exist_ok=True)
+
+
+def test_damaged_checkpoint_is_one_line_and_nothing_else(runs, tmp_path):
+    """Through the command line, as a user sees it: orbax's failed reads used to add thousands of
+    lines of asyncio and TensorStore tracebacks after the error."""
+    full, _, _ = runs
+    run = str(tmp_path / "run")
+    shutil.copytree(full, run)
+    data = max(glob.glob(os.path.join(run, "checkpoints", "4", "state", "**", "d", "*"), recursive=True),
+               key=os.path.getsize)
+    os.truncate(data, 0)
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, os.path.join(repo, "selmo_mjx.py"), "--resume", run], cwd=repo,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 1 and r.stdout == "", (r.stdout, r.stderr[-3000:])
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"selmo_mjx.py: error: checkpoint {run}/checkpoints/4 is damaged ("), \
+        r.stderr[-3000:]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -529,6 +622,8 @@ def test_bad_input_is_one_clear_line(tmp_path):
         S.main(["--batch-size", "0", "--run-root", str(tmp_path)])
     with pytest.raises(SystemExit, match="unknown env 'op4'"):
         S.main(["--env", "op4", "--run-root", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--checkpoint-every-s must be >= 0"):
+        S.main(["--checkpoint-every-s", "-1", "--run-root", str(tmp_path)])
     with pytest.raises(SystemExit, match="no config.json"):
         S.main(["--resume", str(tmp_path)])
     with pytest.raises(SystemExit, match="--env-config 'wide' is not KEY=VALUE"):
@@ -548,6 +643,13 @@ def test_capture_video_without_the_mp4_writer_fails_before_training(tmp_path, mo
     with pytest.raises(SystemExit, match="--capture-video needs the imageio-ffmpeg package"):
         S.main(["--capture-video", "--run-root", str(tmp_path)])
     assert os.listdir(tmp_path) == []  # refused before a run directory was made
+
+
+def test_capture_video_without_offscreen_gl_fails_before_training(tmp_path, monkeypatch):
+    monkeypatch.setattr(common, "offscreen_gl_problem", lambda backend=None: "offscreen rendering is unavailable: X")
+    with pytest.raises(SystemExit, match="--capture-video: offscreen rendering is unavailable"):
+        S.main(["--capture-video", "--run-root", str(tmp_path)])
+    assert os.listdir(tmp_path) == []
 
 
 def test_jaco_smoke_run_with_interleaved_learner_steps(tmp_path):
