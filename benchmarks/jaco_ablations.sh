@@ -73,7 +73,7 @@ case ${1:-} in
     for c in "$@"; do
       flags=$(flags_for "$c")
       cmd="$PYTHON selmo_mjx.py --env jaco --exp-name abl_$c --run-root $ROOT --total-episodes $EPISODES \
---stop-after-s $STOP_S --checkpoint-every 0 --eval-every-snapshots 5 $flags $EXTRA_ARGS"
+--stop-after-s $STOP_S --checkpoint-every 0 --checkpoint-every-s 0 --eval-every-snapshots 5 $flags $EXTRA_ARGS"
       echo "$c: $cmd" | tee "$ROOT/$c.cmd"
       # setsid: the run outlives the shell that started it; memory on demand for processes sharing the card.
       XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 setsid $cmd > "$ROOT/$c.log" 2>&1 < /dev/null &
