@@ -11,6 +11,9 @@ What every env provides:
   - `observation_bounds`: fixed (low, high) per observation dimension, used by the algorithms to
     normalise observations into [-1, 1]; `obs_slices` names the observation's parts (groups).
   - `episode_length` in control steps, and `render(...)` to RGB frames.
+  - `behaviour_features(state) -> [F]`, named by `behaviour_feature_names`: what the robot is
+    doing at one step, from the physics state alone (never the task rewards). Its mean and spread
+    over an episode describe a behaviour (`common` builds a snapshot's descriptor from them).
 
 `wrap_for_training` adds the episode limit, batching and an auto-reset that draws a FRESH random
 initial state (Brax's stock `AutoResetWrapper` replays the first one, which starves curiosity).
@@ -94,6 +97,12 @@ class MjxEnv(Env):
 
     @property
     def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    behaviour_feature_names: tuple[str, ...] = ()
+
+    def behaviour_features(self, state: State) -> jax.Array:
+        """[len(behaviour_feature_names)] float32 features of one (unbatched) state."""
         raise NotImplementedError
 
     def render(

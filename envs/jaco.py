@@ -57,6 +57,11 @@ p = pinch-site position, c = cube centre, z_rest = the cube's half size (resting
   move_red     = 1[ |linear velocity of the red cube| > move_speed ]           (0.05 m/s)
 lift asks for the cube clearly above its resting height AND at the pinch site, i.e. held in the
 hand, so that a cube pushed up a slanted wall or tossed into the air does not count.
+
+Behaviour features (15 per step, `behaviour_features`; no task reward among them): the pinch
+site's position (3); the mean finger angle (rad, how closed the hand is); the summed fingertip
+force (N); per cube, red then blue: its position (3), its speed (m/s) and its distance to the
+pinch site (m).
 """
 
 from __future__ import annotations
@@ -265,6 +270,16 @@ class Jaco(MjxEnv):
         )
 
     # -- observation and rewards ---------------------------------------------------------------
+    behaviour_feature_names = ("pinch_x", "pinch_y", "pinch_z", "finger_closure", "touch_total") + tuple(
+        f"{c}_{n}" for c in CUBES for n in ("x", "y", "z", "speed", "hand_distance"))
+
+    def behaviour_features(self, state: State) -> jax.Array:
+        o, S = state.obs, OBS_SLICES
+        parts = [o[S["pinch_site_pos"]], jnp.mean(o[S["finger_joints_pos"]])[None], jnp.sum(o[S["fingertip_sensors"]])[None]]
+        for c in CUBES:
+            parts += [o[S[f"{c}_pos"]], jnp.linalg.norm(o[S[f"{c}_linvel"]])[None], jnp.linalg.norm(o[S[f"{c}_rel_pos"]])[None]]
+        return jnp.concatenate(parts).astype(jnp.float32)
+
     def observe(self, data: mjx.Data):
         """Observation (72) and the task rewards of a physics state."""
         c = self.config

@@ -27,6 +27,10 @@ Task rewards, in [0, 1], every step (`state.metrics`; `state.reward` is walk_for
   walk_backward = upright * clip(-v / target_speed, 0, 1)
 where upright = 1 while the tilt is within `max_tilt_deg`, else 0, and target_speed = 0.25 m/s
 (dm_control's `tolerance(v, bounds=(target, inf), margin=target, sigmoid="linear")`).
+
+Behaviour features (30 per step, `behaviour_features`; no task reward among them): torso height
+(m); torso velocity along and across its heading (m/s) and yaw rate (rad/s); gravity in the IMU
+frame (3, the posture); the IMU gyro (3); the 20 joint angles (rad, the pose).
 """
 
 from __future__ import annotations
@@ -147,6 +151,21 @@ class OP3(MjxEnv):
         )
 
     # -- observation and rewards ---------------------------------------------------------------
+    behaviour_feature_names = ("torso_height", "forward_speed", "lateral_speed", "yaw_rate", "gravity_x",
+                               "gravity_y", "gravity_z", "gyro_x", "gyro_y", "gyro_z") + tuple(
+                                   f"joint_{i}" for i in range(20))
+
+    def behaviour_features(self, state: State) -> jax.Array:
+        data = state.pipeline_state
+        torso_x = data.xmat[self._torso_body][:2, 0]
+        heading = torso_x / jnp.maximum(jnp.linalg.norm(torso_x), 1e-6)
+        across = jnp.array([-heading[1], heading[0]])
+        v = data.qvel[:2]
+        o = state.obs
+        return jnp.concatenate([data.qpos[2:3], jnp.stack([v @ heading, v @ across, data.qvel[5]]),
+                                o[OBS_SLICES["imu_gravity"]], o[OBS_SLICES["imu_angular_vel"]],
+                                o[OBS_SLICES["joints_pos"]]]).astype(jnp.float32)
+
     def observe(self, data: mjx.Data, action_filter: jax.Array):
         """Observation, task rewards and the termination flag of a physics state."""
         torso_rot = data.xmat[self._torso_body]  # columns are the torso axes in the world frame

@@ -145,6 +145,20 @@ def test_random_actions_stay_inside_the_observation_bounds(env, train, first_sta
     assert np.ptp(pinch, axis=0).max() > 0.1  # the hand did move around
 
 
+def test_behaviour_features_for_the_reset_states(env, first_state):
+    f = np.asarray(jax.vmap(env.behaviour_features)(first_state))
+    assert f.shape == (N_ENVS, len(env.behaviour_feature_names)) == (N_ENVS, 15)
+    feat = {n: f[:, i] for i, n in enumerate(env.behaviour_feature_names)}
+    obs = np.asarray(first_state.obs)
+    np.testing.assert_array_equal(np.stack([feat["pinch_x"], feat["pinch_y"], feat["pinch_z"]], 1), obs[:, OBS_SLICES["pinch_site_pos"]])
+    for c in ("red", "blue"):
+        np.testing.assert_array_equal(np.stack([feat[f"{c}_x"], feat[f"{c}_y"], feat[f"{c}_z"]], 1), obs[:, OBS_SLICES[f"{c}_pos"]])
+        np.testing.assert_allclose(feat[f"{c}_hand_distance"], np.linalg.norm(obs[:, OBS_SLICES[f"{c}_rel_pos"]], axis=1), rtol=1e-6)
+        np.testing.assert_allclose(feat[f"{c}_speed"], 0.0, atol=1e-6)  # at rest after a reset
+    np.testing.assert_allclose(feat["finger_closure"], obs[:, OBS_SLICES["finger_joints_pos"]].mean(1), rtol=1e-6)
+    np.testing.assert_allclose(feat["touch_total"], 0.0)
+
+
 def test_reset_is_random_and_cubes_spawn_apart_in_the_bin(env, first_state):
     obs = np.asarray(first_state.obs)
     assert np.min(np.abs(obs[0] - obs[1:]).max(axis=1)) > 1e-3, "two keys gave the same start"

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 import envs
+from brax.envs.base import State
+
 from envs.op3 import OBS_SLICES
 
 
@@ -132,6 +134,24 @@ def test_walk_rewards_for_set_velocities(env, jitted, pipeline_init):
         qvel[:2] = speed * np.array([-heading[1], heading[0]])
         _, rewards, _ = observe(_data_at(pipeline_init, qpos, qvel), zero_filter)
         assert float(rewards["walk_forward"]) < 1e-5 and float(rewards["walk_backward"]) < 1e-5
+
+
+def test_behaviour_features_for_a_set_state(env, jitted, pipeline_init):
+    """Speed along / across the heading and the yaw rate follow the torso, not the world axes."""
+    _, _, observe = jitted
+    qpos = env.mj_model.keyframe("stand").qpos.copy()
+    qpos[3:7] = _rotation_quat([0, 0, 1], 90.0)  # heading = world +y
+    qvel = np.zeros(env.mj_model.nv)
+    qvel[:2], qvel[5] = [0.3, 0.2], 0.7  # 0.2 m/s forward, 0.3 m/s to the robot's right
+    data = _data_at(pipeline_init, qpos, qvel)
+    obs, _, _ = observe(data, jnp.zeros(20))
+    f = np.asarray(env.behaviour_features(State(data, obs, jnp.zeros(()), jnp.zeros(()), {}, {})))
+    names = env.behaviour_feature_names
+    assert f.shape == (len(names),) == (30,) and f.dtype == np.float32
+    feat = dict(zip(names, f))
+    np.testing.assert_allclose([feat["torso_height"], feat["forward_speed"], feat["lateral_speed"], feat["yaw_rate"]],
+                               [qpos[2], 0.2, -0.3, 0.7], atol=1e-5)
+    np.testing.assert_allclose(f[-20:], qpos[7:], atol=1e-6)  # the pose
 
 
 def test_mjx_step_matches_c_mujoco(env, jitted, pipeline_init):
