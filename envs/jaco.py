@@ -23,12 +23,12 @@ Observation (72, float32), in the paper's order (Table "JACO"); `OBS_SLICES` nam
 `observation_bounds` are fixed boxes of what the robot reaches, so that a normalised dimension
 uses most of [-1, 1] (SelMo's curiosity reward weighs each dimension by its normalised error):
 joint ranges + 0.1 rad; 1.5x the servo speed limits; touch 0..30 N (a held scripted grasp presses
-14 N per finger, 28 N at most); the pinch site's reach; cube centres in the bin region (x, y within
-+-0.25 m, the rim is at +-0.22; z 0..0.45 m, so a 5 cm lift moves the normalised height by 0.22);
-rel_pos as cube box minus pinch-site box; cube speeds 1 m/s, spins 10 rad/s. Measured in C MuJoCo
-from resets under Gaussian (std 0.7), uniform and held-uniform random actions and scripted grasps
-and presses (28,000 steps): outside the bounds fell 0.56% of the touch values (impacts and
-presses, which clip) and no other value. `wide_observation_bounds` restores the
+14 N per finger, 28.5 N at most); the pinch site's reach; cube centres in the bin region (x, y
+within +-0.25 m, the rim is at +-0.22; z 0..0.45 m, so a 5 cm lift moves the normalised height by
+0.22); rel_pos as cube box minus pinch-site box; cube speeds 1 m/s, spins 10 rad/s. Measured in
+C MuJoCo by `benchmarks/jaco_probe.py` (16,000 steps from resets under Gaussian and held-uniform
+random actions, scripted grasps and presses): outside the bounds fell 1.15% of the touch readings
+(presses and impacts, which clip) and no other value. `wide_observation_bounds` restores the
 earlier boxes (cubes +-1 m, rel_pos +-2 m, touch 20 N, 2x speed limits), for ablations.
 
 Action (9) in [-1, 1] (clipped): joint VELOCITY targets, arm joints 1..6 then fingers 1..3,

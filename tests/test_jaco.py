@@ -129,8 +129,8 @@ def _outside(obs, bounds):
 
 def test_random_actions_stay_inside_the_observation_bounds(env, train, first_state):
     """From resets, 200 steps of Gaussian (the initial policy's std 0.7) and of uniform actions:
-    no observation leaves the bounds (C MuJoCo, 28,000 steps with contacts: only 0.56% of the
-    touch readings did, from impacts that clip)."""
+    no observation leaves the bounds (benchmarks/jaco_probe.py: with scripted presses too, only
+    1.15% of the touch readings did, which clip)."""
     _, _, step = train
     rng = np.random.default_rng(3)
     obs = []
