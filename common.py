@@ -44,9 +44,11 @@ import json
 import logging
 import math
 import os
+import subprocess
 import tempfile
+import time
 from pathlib import Path
-from typing import Any, Callable, Iterable, Literal, Mapping, Sequence
+from typing import Any, Callable, Iterable, Literal, Mapping, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -279,6 +281,320 @@ def quiet_third_party(log_path: str | None = None) -> Callable[[], None]:
 
 
 # ---------------------------------------------------------------------------------------------
+# Snapshot bank: a directory of stacked-parameter chunks and one atomically replaced manifest
+# ---------------------------------------------------------------------------------------------
+BANK_FORMAT = "selmo-mjx-snapshot-bank"
+BANK_VERSION = 1
+_MANIFEST = "manifest.json"
+
+
+class BankError(ValueError):
+    """A snapshot bank that cannot be used (missing, damaged, wrong env)."""
+
+
+class Bank(NamedTuple):
+    """A whole bank in memory: `params` is the policy param tree with a leading snapshot axis."""
+
+    params: Any
+    episodes: np.ndarray  # [S] completed episodes when each snapshot was taken
+    wall_times: np.ndarray  # [S] seconds of training (over resumes) at each snapshot
+    env: str
+    obs_low: np.ndarray
+    obs_high: np.ndarray
+    config: dict
+    code_version: str
+    meta: dict  # the full manifest minus the chunk list
+
+    @property
+    def obs_bounds(self):
+        return self.obs_low, self.obs_high
+
+    def __len__(self):
+        return len(self.episodes)
+
+
+def code_version(script: str | None = None) -> str:
+    """Git commit of the repository of `script` (default: this file) + '-dirty' if `script` has
+    uncommitted changes, or a hash of the file outside git."""
+    script = os.path.abspath(script or __file__)
+    here = os.path.dirname(script)
+    try:
+        sha = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--", os.path.basename(script)],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return sha + ("-dirty" if dirty else "")
+    except Exception:
+        with open(script, "rb") as f:
+            return "file-sha256:" + hashlib.sha256(f.read()).hexdigest()[:16]
+
+
+def _read_manifest(path: str) -> dict:
+    mpath = os.path.join(path, _MANIFEST)
+    if not os.path.isdir(path) or not os.path.exists(mpath):
+        raise BankError(f"no snapshot bank at {path}: pass the bank folder a selmo_mjx.py run wrote (runs/<run>/bank)")
+    try:
+        with open(mpath) as f:
+            manifest = json.load(f)
+    except (OSError, ValueError) as e:
+        raise BankError(f"snapshot bank {path} is damaged ({_MANIFEST} unreadable: {e}); restore it from an intact copy") from None
+    if manifest.get("format") != BANK_FORMAT or manifest.get("format_version") != BANK_VERSION:
+        raise BankError(f"{path} is not a version-{BANK_VERSION} {BANK_FORMAT} (got format "
+                        f"{manifest.get('format')!r} v{manifest.get('format_version')!r})")
+    return manifest
+
+
+def bank_create(path: str, env: str, obs_bounds, config: dict, version: str | None = None,
+                extra: dict | None = None) -> None:
+    """Start an empty bank at `path` (refuses to overwrite one)."""
+    if os.path.exists(os.path.join(path, _MANIFEST)):
+        raise BankError(f"a snapshot bank already exists at {path}; pick another path or delete it")
+    os.makedirs(path, exist_ok=True)
+    manifest = dict(format=BANK_FORMAT, format_version=BANK_VERSION, env=env,
+                    obs_low=np.asarray(obs_bounds[0], np.float64).tolist(),
+                    obs_high=np.asarray(obs_bounds[1], np.float64).tolist(),
+                    obs_normaliser="fixed env bounds -> [-1, 1], clipped", config=config,
+                    code_version=version or code_version(), created=time.time(), chunks=[], **(extra or {}))
+    atomic_write_bytes(os.path.join(path, _MANIFEST), json.dumps(manifest).encode())
+
+
+def bank_append(path: str, stacked_params, episodes: Sequence[int], wall_times: Sequence[float]) -> int:
+    """Append snapshots (params with a leading axis of len(episodes)); returns the bank size.
+
+    The chunk is written first (atomically), then the manifest that lists it (atomically): a crash
+    leaves at worst an unlisted chunk file, never a bank that loads wrong.
+    """
+    from flax import serialization
+
+    manifest = _read_manifest(path)
+    n = len(episodes)
+    leaves = jax.tree.leaves(stacked_params)
+    if not leaves or any(np.shape(x)[0] != n for x in leaves) or len(wall_times) != n:
+        raise ValueError("bank_append: every param leaf needs a leading axis of len(episodes) == len(wall_times)")
+    data = serialization.msgpack_serialize(jax.tree.map(np.asarray, stacked_params))
+    name = f"chunk_{len(manifest['chunks']):06d}_{os.getpid()}_{time.time_ns()}.msgpack"
+    atomic_write_bytes(os.path.join(path, name), data)
+    manifest["chunks"].append(dict(file=name, sha256=hashlib.sha256(data).hexdigest(), bytes=len(data),
+                                   episodes=[int(e) for e in episodes], wall_times=[float(w) for w in wall_times]))
+    atomic_write_bytes(os.path.join(path, _MANIFEST), json.dumps(manifest).encode())
+    return sum(len(c["episodes"]) for c in manifest["chunks"])
+
+
+def bank_truncate(path: str, num_snapshots: int) -> None:
+    """Keep only the first `num_snapshots` snapshots (chunk granularity; used on resume).
+
+    The kept chunks are checked against their checksums first (a damaged bank is refused before
+    any training would append to it), and afterwards the chunk and temporary files the manifest
+    no longer lists are deleted: the snapshots taken after the checkpoint, and a chunk written
+    just before a kill that never got into the manifest.
+    """
+    manifest = _read_manifest(path)
+    kept, total = [], 0
+    for c in manifest["chunks"]:
+        if total + len(c["episodes"]) > num_snapshots:
+            break
+        kept.append(c)
+        total += len(c["episodes"])
+    if total != num_snapshots:
+        raise BankError(f"bank {path} cannot be cut at {num_snapshots} snapshots (chunk boundary)")
+    for c in kept:
+        _chunk_bytes(path, c)
+    manifest["chunks"] = kept
+    atomic_write_bytes(os.path.join(path, _MANIFEST), json.dumps(manifest).encode())
+    listed = {c["file"] for c in kept}
+    for name in os.listdir(path):  # only names this module writes: chunk_*.msgpack and their temporaries
+        ours = (name.startswith("chunk_") and name.endswith(".msgpack")) or name.startswith((".chunk_", f".{_MANIFEST}."))
+        if ours and name not in listed:
+            os.remove(os.path.join(path, name))
+
+
+def _chunk_bytes(path: str, c: dict) -> bytes:
+    """The bytes of the manifest's chunk entry `c`; a one-line BankError if missing or damaged."""
+    try:
+        with open(os.path.join(path, c["file"]), "rb") as f:
+            data = f.read()
+    except OSError:
+        raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} missing); "
+                        "restore it from an intact copy or re-export") from None
+    if len(data) != c["bytes"] or hashlib.sha256(data).hexdigest() != c["sha256"]:
+        raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} fails its checksum); "
+                        "restore it from an intact copy or re-export")
+    return data
+
+
+def bank_size(path: str) -> int:
+    return sum(len(c["episodes"]) for c in _read_manifest(path)["chunks"])
+
+
+def load_bank(path: str, expected_env: str | None = None) -> Bank:
+    """The whole bank with stacked params (numpy); refuses a damaged bank or the wrong env."""
+    from flax import serialization
+
+    manifest = _read_manifest(path)
+    if expected_env is not None and manifest["env"] != expected_env:
+        raise BankError(f"snapshot bank {path} holds {manifest['env']!r} policies, not {expected_env!r}: "
+                        f"pass a bank trained on {expected_env}")
+    chunks, structure = [], None
+    for c in manifest["chunks"]:
+        tree = serialization.msgpack_restore(_chunk_bytes(path, c))
+        shapes = jax.tree.map(lambda x: x.shape[1:], tree)
+        if structure is None:
+            structure = shapes
+        elif jax.tree.structure(shapes) != jax.tree.structure(structure) or jax.tree.leaves(shapes) != jax.tree.leaves(structure):
+            raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} has other parameter shapes)")
+        chunks.append(tree)
+    params = None
+    if chunks:
+        params = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *chunks)
+    episodes = np.asarray([e for c in manifest["chunks"] for e in c["episodes"]], np.int64)
+    wall = np.asarray([w for c in manifest["chunks"] for w in c["wall_times"]], np.float64)
+    meta = {k: v for k, v in manifest.items() if k != "chunks"}
+    return Bank(params, episodes, wall, manifest["env"], np.asarray(manifest["obs_low"], np.float32),
+                np.asarray(manifest["obs_high"], np.float32), manifest["config"], manifest["code_version"], meta)
+
+
+def export_bank(src: str, dst: str, stride: int | None = None, episode_range: tuple | None = None,
+                indices: Sequence[int] | None = None) -> Bank:
+    """Write a smaller bank at `dst` (one chunk) holding chosen snapshots of `src`.
+
+    Selection, applied in this order: `indices` (snapshot positions), `episode_range` = (lo, hi)
+    inclusive on episode counts (None for an open end), then every `stride`-th of what is left.
+    """
+    bank = load_bank(src)
+    sel = np.arange(len(bank))
+    if indices is not None:
+        indices = np.asarray(indices, np.int64)
+        if indices.size and (indices.min() < -len(bank) or indices.max() >= len(bank)):
+            raise BankError(f"export_bank: indices out of range for a bank of {len(bank)} snapshots")
+        sel = sel[indices]
+    if episode_range is not None:
+        lo, hi = episode_range
+        ep = bank.episodes[sel]
+        keep = np.ones(sel.shape, bool)
+        if lo is not None:
+            keep &= ep >= lo
+        if hi is not None:
+            keep &= ep <= hi
+        sel = sel[keep]
+    if stride is not None:
+        if stride <= 0:
+            raise BankError(f"export_bank: stride must be positive, got {stride}")
+        sel = sel[::stride]
+    if sel.size == 0:
+        raise BankError("export_bank: the selection is empty")
+    extra = {k: v for k, v in bank.meta.items() if k not in ("format", "format_version", "env", "obs_low", "obs_high",
+                                                               "obs_normaliser", "config", "code_version", "created")}
+    extra.update(exported_from=os.path.abspath(src), source_indices=sel.tolist())
+    bank_create(dst, bank.env, bank.obs_bounds, bank.config, bank.code_version, extra)
+    bank_append(dst, jax.tree.map(lambda x: x[sel], bank.params), bank.episodes[sel], bank.wall_times[sel])
+    return load_bank(dst)
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints: orbax, the full train state of any script (a pytree) + a JSON dict of host state
+# ---------------------------------------------------------------------------------------------
+CHECKPOINTS = "checkpoints"
+OLD_SACX_CHECKPOINT = "checkpoint.msgpack"  # sacx_mjx.py's format before the orbax one
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be restored."""
+
+
+def _ckpt_manager(run_dir: str, create: bool):
+    import orbax.checkpoint as ocp
+
+    return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, CHECKPOINTS)),
+                                 options=ocp.CheckpointManagerOptions(max_to_keep=2, create=create))
+
+
+@jax.jit
+def _checksums(leaves):
+    """A wrapping uint32 sum of every leaf's bits: orbax stores no checksum, and a flipped bit in
+    a replay or in params would otherwise restore silently."""
+
+    def one(x):
+        if x.dtype == jnp.bool_:
+            u = x.astype(jnp.uint32)
+        elif x.dtype.itemsize == 4:
+            u = jax.lax.bitcast_convert_type(x, jnp.uint32)
+        else:
+            u = jax.lax.bitcast_convert_type(x, jnp.dtype(f"uint{8 * x.dtype.itemsize}")).astype(jnp.uint32)
+        return jnp.sum(u, dtype=jnp.uint32)
+
+    return [one(x) for x in leaves]
+
+
+def save_checkpoint(run_dir: str, step: int, state: Any, meta: dict) -> None:
+    """Write `state` (any pytree of arrays) and `meta` (JSON) as checkpoint `step` of `run_dir`.
+
+    Orbax writes into a temp folder and renames it when complete, so a crash never leaves a half
+    checkpoint that restores; the two newest are kept. Each leaf's checksum goes into the meta,
+    and every file's sha256 next to it, so that restore refuses a damaged checkpoint before orbax
+    reads it: a failed orbax read raises one error but leaves thousands of lines of
+    asyncio/TensorStore tracebacks on the terminal as the rest of its reads fail after it.
+    """
+    import orbax.checkpoint as ocp
+
+    # Zero-size leaves (unused mjx.Data fields) cannot be saved; restore rebuilds them.
+    leaves = {f"{i:05d}": x for i, x in enumerate(jax.tree.leaves(state)) if x.size}
+    meta = {**meta, "checksums": [int(c) for c in jax.device_get(_checksums(list(leaves.values())))]}
+    with _ckpt_manager(run_dir, create=True) as mgr:
+        mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(leaves), meta=ocp.args.JsonSave(meta)), force=True)
+        mgr.wait_until_finished()
+    write_file_digests(os.path.join(run_dir, CHECKPOINTS, str(step)))
+
+
+def latest_checkpoint(run_dir: str, script: str) -> int:
+    """The newest complete checkpoint step of `run_dir`; a one-line CheckpointError if none."""
+    if os.path.exists(os.path.join(run_dir, OLD_SACX_CHECKPOINT)) and not os.path.isdir(os.path.join(run_dir, CHECKPOINTS)):
+        raise CheckpointError(f"{run_dir}/{OLD_SACX_CHECKPOINT} was written by the old checkpoint format of "
+                              f"{script}, which this version no longer reads; start the run again without --resume")
+    if not os.path.isdir(os.path.join(run_dir, CHECKPOINTS)):
+        raise CheckpointError(no_checkpoint_message(run_dir, script))
+    with _ckpt_manager(run_dir, create=False) as mgr:
+        step = mgr.latest_step()
+    if step is None:
+        raise CheckpointError(no_checkpoint_message(run_dir, script))
+    return step
+
+
+def restore_checkpoint(run_dir: str, template: Any, script: str) -> tuple[Any, dict]:
+    """The latest checkpoint of `run_dir` shaped like `template` (arrays, or shapes from
+    jax.eval_shape), and its meta; a one-line CheckpointError if missing, damaged or of another
+    config. `script` names the command to rerun in the message for a run without a checkpoint."""
+    import orbax.checkpoint as ocp
+
+    step = latest_checkpoint(run_dir, script)
+    where = f"checkpoint {run_dir}/{CHECKPOINTS}/{step}"
+    problem = file_digest_problem(os.path.join(run_dir, CHECKPOINTS, str(step)))
+    if problem:
+        raise CheckpointError(f"{where} is damaged ({problem}); delete that folder to fall back to the previous one")
+    t_leaves, treedef = jax.tree.flatten(template)
+    default = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    abstract = {f"{i:05d}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None) or default)
+                for i, x in enumerate(t_leaves) if x.size}
+    with _ckpt_manager(run_dir, create=False) as mgr:
+        try:
+            out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
+                                                            meta=ocp.args.JsonRestore()))
+        except Exception as e:  # orbax/tensorstore raise many types; all mean the same to a user
+            msg = (str(e).splitlines() or [""])[0][:80]
+            raise CheckpointError(f"{where} is damaged or from another config ({type(e).__name__}: {msg}); "
+                                  "delete that folder to fall back to the previous one") from None
+    stored = [out["state"][k] for k in abstract]
+    meta = dict(out["meta"])
+    checksums = meta.pop("checksums", None)  # None: an rhpo_mjx.py checkpoint from before they were stored
+    if checksums is not None and [int(c) for c in jax.device_get(_checksums(stored))] != checksums:
+        raise CheckpointError(f"{where} is damaged (checksum mismatch); delete that folder to fall back to the previous one")
+    if any(x.shape != a.shape or x.dtype != a.dtype for x, a in zip(stored, abstract.values())):
+        raise CheckpointError(f"{where} does not match this config")
+    leaves = [out["state"][f"{i:05d}"] if x.size else x if isinstance(x, jax.Array) else jnp.zeros(x.shape, x.dtype)
+              for i, x in enumerate(t_leaves)]
+    return jax.tree.unflatten(treedef, leaves), meta
+
+
+# ---------------------------------------------------------------------------------------------
 # Offscreen rendering
 # ---------------------------------------------------------------------------------------------
 # What each MUJOCO_GL backend loads, and how a user gets it (the library is what a fresh machine lacks).
@@ -297,7 +613,6 @@ def offscreen_gl_problem(backend: str | None = None) -> str | None:
     The context is made in a child process: a missing library fails there without the noise of a
     half-built context's destructor, and a broken driver cannot take this process down with it.
     """
-    import subprocess
     import sys
 
     backend = (backend or os.environ.get("MUJOCO_GL") or "glfw").lower()
@@ -963,6 +1278,47 @@ def select_snapshots(
             seen.add(i)
             unique.append((i, label))
     return unique
+
+
+def evaluate_bank(run_dir: str, env, bank: Bank, policy_fn: Callable, key: jax.Array, num_rollouts: int,
+                  snapshot_chunk: int = 0, title: str = "") -> dict[str, np.ndarray]:
+    """Every snapshot of `bank` on every task of `env` (`evaluate_policies`), written to the run's
+    emergence timeline: `run_dir`/TIMELINE_CSV and TIMELINE_PNG. Returns the results."""
+    t0 = time.time()
+    results = evaluate_policies(env, policy_fn, bank.params, key, num_rollouts=num_rollouts,
+                                snapshot_chunk=snapshot_chunk or None)
+    write_timeline_csv(os.path.join(run_dir, TIMELINE_CSV), bank.episodes, results)
+    plot_timeline(os.path.join(run_dir, TIMELINE_PNG), bank.episodes, results, tasks=env.task_names,
+                  title=f"{title}: {len(bank)} snapshots x {num_rollouts} rollouts")
+    print(f"evaluated {len(bank)} snapshots x {num_rollouts} rollouts in {time.time() - t0:.1f} s: "
+          f"{os.path.join(run_dir, TIMELINE_CSV)}, {TIMELINE_PNG}")
+    return results
+
+
+def write_snapshot_videos(run_dir: str, env, bank: Bank, results: Mapping[str, np.ndarray] | None, policy_fn: Callable,
+                          at_episodes: Sequence[int] = (), best_on: Sequence[str] = ()) -> list[str]:
+    """mp4 of each chosen snapshot (`select_snapshots`; policy mean, one episode) and a labelled
+    side-by-side montage, in `run_dir`/videos. Nothing chosen: the first, middle and last snapshot."""
+    chosen = select_snapshots(bank.episodes, results, at_episodes, best_on)
+    if not chosen:
+        n = len(bank)
+        chosen = select_snapshots(bank.episodes, None, [int(bank.episodes[i]) for i in sorted({0, n // 2, n - 1})])
+    os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
+    fps = 1.0 / env.ctrl_dt
+    clips, paths = [], []
+    for i, label in chosen:
+        frames = rollout_frames(env, policy_fn, take_snapshot(bank.params, i), jax.random.PRNGKey(i))
+        path = os.path.join(run_dir, "videos", f"snapshot_{i:04d}_episode_{int(bank.episodes[i])}.mp4")
+        write_video(path, frames, fps=fps)
+        clips.append(frames)
+        paths.append(path)
+        print(f"video: {path} ({label})")
+    if len(clips) > 1:
+        path = os.path.join(run_dir, "videos", "montage.mp4")
+        write_video(path, montage(clips, [label for _, label in chosen]), fps=fps)
+        paths.append(path)
+        print(f"video: {path}")
+    return paths
 
 
 # ---------------------------------------------------------------------------------------------

@@ -66,18 +66,6 @@ import numpy as np
 import optax
 
 import common
-import selmo_mjx  # snapshot bank format (load_bank), the snapshot policy network, shared math
-# The same formulas as SelMo's (one implementation, tested in tests/test_selmo.py).
-from selmo_mjx import (  # noqa: E402
-    clip_duals,
-    dual_value,
-    e_step_weights_and_temperature_loss,
-    gaussian_kl,
-    gaussian_log_prob,
-    kl_penalty_and_dual_loss,
-    normalize_obs,
-    retrace_targets,
-)
 
 
 # =============================================================================================
@@ -325,7 +313,7 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
         raise ValueError(f"--phase {args.phase} needs --bank (a selmo_mjx.py run directory or bank); "
                          "use --phase none for the no-skill baseline")
     path = resolve_bank_path(args.bank)
-    bank = selmo_mjx.load_bank(path, expected_env=args.env)  # BankError (a ValueError) says why
+    bank = common.load_bank(path, expected_env=args.env)  # BankError (a ValueError) says why
     if len(bank) == 0 or bank.params is None:
         raise ValueError(f"snapshot bank {path} is empty")
     p = bank.params["params"]
@@ -349,7 +337,42 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
 # =============================================================================================
 # Networks and the mixture
 # =============================================================================================
+def normalize_obs(obs: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
+    """Fixed-bounds map of observations into [-1, 1], clipped (SelMo's normaliser)."""
+    low, high = jnp.asarray(low), jnp.asarray(high)
+    return jnp.clip(2.0 * (obs - low) / (high - low) - 1.0, -1.0, 1.0)
+
+
 _small_init = nn.initializers.variance_scaling(1e-4, "fan_in", "truncated_normal")
+
+
+class Policy(nn.Module):
+    """SelMo's Gaussian policy: [256, elu, 256, elu, 128, elu] torso, mean and softplus-stddev heads.
+    The trainable component, and the network of every frozen snapshot (same layer names)."""
+
+    action_size: int
+    hidden: Sequence[int] = (256, 256, 128)
+    init_scale: float = 0.7
+    min_scale: float = 1e-6
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs
+        for i, h in enumerate(self.hidden):
+            x = nn.elu(nn.Dense(h, name=f"hidden_{i}")(x))
+        mean = nn.Dense(self.action_size, kernel_init=_small_init, name="mean")(x)
+        raw = nn.Dense(self.action_size, kernel_init=_small_init, name="stddev")(x)
+        std = jax.nn.softplus(raw) * (self.init_scale / jax.nn.softplus(0.0)) + self.min_scale
+        return mean, std
+
+
+def snapshot_apply(params, obs, obs_bounds, init_scale: float, min_scale: float):
+    """(mean, stddev) of one SelMo snapshot at RAW observations, normalised with its bank's bounds;
+    the layer sizes are read from `params`."""
+    p = params["params"]
+    hidden = tuple(int(p[f"hidden_{i}"]["kernel"].shape[-1]) for i in range(len(p) - 2))
+    module = Policy(int(p["mean"]["kernel"].shape[-1]), hidden, init_scale, min_scale)
+    return module.apply(params, normalize_obs(obs, *obs_bounds))
 
 
 class HighLevel(nn.Module):
@@ -411,12 +434,12 @@ class Spec(NamedTuple):
     skill_init_scale: float
     skill_min_scale: float
     skill_shapes: tuple  # param shapes of one snapshot (flattened), for the cache key
-    episode_length: int  # >= traj_len: V(s') can share the E-step's rows (selmo_mjx.value_rows)
+    episode_length: int  # >= traj_len: V(s') can share the E-step's rows (value_rows)
 
 
 class Nets(NamedTuple):
     high: HighLevel
-    comp: selmo_mjx.Policy
+    comp: Policy
     critic: Critic
     norm: Any  # raw obs -> [-1, 1]
     skills: Any  # (frozen params, raw obs [..., obs]) -> (means, stds) [..., K, D], or None
@@ -429,7 +452,7 @@ def make_skills(spec: Spec):
     s_bounds = (jnp.asarray(spec.skill_obs_low, jnp.float32), jnp.asarray(spec.skill_obs_high, jnp.float32))
 
     def skills(frozen, obs):
-        one = lambda p: selmo_mjx.policy_apply(p, obs, s_bounds, spec.skill_init_scale, spec.skill_min_scale)  # noqa: E731
+        one = lambda p: snapshot_apply(p, obs, s_bounds, spec.skill_init_scale, spec.skill_min_scale)  # noqa: E731
         means, stds = jax.vmap(one)(jax.lax.stop_gradient(frozen))  # [K, ..., D]
         return jax.lax.stop_gradient((jnp.moveaxis(means, 0, -2), jnp.moveaxis(stds, 0, -2)))
 
@@ -439,7 +462,7 @@ def make_skills(spec: Spec):
 def make_nets(args: Args, spec: Spec) -> Nets:
     low, high = jnp.asarray(spec.obs_low, jnp.float32), jnp.asarray(spec.obs_high, jnp.float32)
     norm = lambda o: normalize_obs(o, low, high)  # noqa: E731
-    comp = selmo_mjx.Policy(spec.act_size, tuple(args.policy_hidden), args.policy_init_scale, args.policy_min_scale)
+    comp = Policy(spec.act_size, tuple(args.policy_hidden), args.policy_init_scale, args.policy_min_scale)
     return Nets(HighLevel(spec.num_skills + 1, tuple(args.high_level_hidden)), comp,
                 Critic(tuple(args.critic_hidden)), norm, make_skills(spec))
 
@@ -469,6 +492,80 @@ def deterministic_action(logits, means, stds, how: str):
 # =============================================================================================
 # Losses
 # =============================================================================================
+def gaussian_log_prob(x, mean, std):
+    """Log density of a diagonal Gaussian: the per-dimension terms summed over the last axis."""
+    return jnp.sum(-0.5 * jnp.square((x - mean) / std) - jnp.log(std) - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
+
+
+def gaussian_kl(mean_p, std_p, mean_q, std_q):
+    """Per-dimension KL(N(mean_p, std_p) || N(mean_q, std_q))."""
+    return jnp.log(std_q / std_p) + (jnp.square(std_p) + jnp.square(mean_p - mean_q)) / (2.0 * jnp.square(std_q)) - 0.5
+
+
+def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount):
+    """Retrace Q targets of one trajectory (all inputs [T]), as a parallel scan (see selmo_mjx.py):
+    G_t = r_t + g (1 - term_t) [V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1}))]."""
+    shift = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])  # noqa: E731  (x_{t+1}, 0 at T)
+    keep = discount * (1.0 - terminal)
+    b = keep * (1.0 - episode_end) * shift(c)
+    a = reward + keep * v_next - b * shift(q_taken)
+
+    def compose(later, earlier):  # (f_t o f_{t+1} o ...)(x) = a + b x
+        return earlier[0] + earlier[1] * later[0], earlier[1] * later[1]
+
+    return jax.lax.associative_scan(compose, (a, b), reverse=True)[0]
+
+
+def trace_coefficients(log_rho, retrace_lambda: float):
+    """Retrace's truncated importance weights c = lambda * min(1, pi(a|s) / mu(a|s))."""
+    return retrace_lambda * jnp.minimum(1.0, jnp.exp(log_rho))
+
+
+def value_rows(obs, next_obs, truncation, one_truncation_per_trajectory: bool):
+    """The states ([B, R, O]) where the target mixture and critic are evaluated, and the row of
+    each s'_t ([B, T]): s_0..s_{T-1}, then s'_{T-1} and the true last observation of a truncation
+    (R = T + 2, enough when at most one time limit falls in a trajectory), else every s'_t (R = 2T)."""
+    B, T = truncation.shape
+    if not one_truncation_per_trajectory:
+        return jnp.concatenate([obs, next_obs], axis=1), jnp.broadcast_to(T + jnp.arange(T), (B, T))
+    tau = jnp.argmax(truncation, axis=1)  # the truncated step (0 if none: then its row is unused)
+    extra = jnp.stack([next_obs[:, T - 1], next_obs[jnp.arange(B), tau]], axis=1)
+    shifted = jnp.minimum(jnp.arange(T) + 1, T)  # s'_t = s_{t+1}; s'_{T-1} in row T
+    rows = jnp.where(truncation > 0, T + 1, shifted[None, :])
+    return jnp.concatenate([obs, extra], axis=1), rows
+
+
+_MPO_EPS = 1e-8
+_MIN_LOG_DUAL = -18.0
+
+
+def dual_value(x):
+    """A dual variable (temperature or KL multiplier) from its unconstrained parameter."""
+    return jax.nn.softplus(x) + _MPO_EPS
+
+
+def clip_duals(duals):
+    return jax.tree.map(lambda x: jnp.maximum(x, _MIN_LOG_DUAL), duals)
+
+
+def e_step_weights_and_temperature_loss(q_values, epsilon: float, temperature):
+    """Non-parametric E-step: weights softmax(Q / eta) over the N samples ([N, S]) and the
+    temperature dual eta * (epsilon + mean_S log mean_N exp(Q / eta))."""
+    tempered = jax.lax.stop_gradient(q_values) / temperature
+    weights = jax.lax.stop_gradient(jax.nn.softmax(tempered, axis=0))
+    log_mean_exp = jax.scipy.special.logsumexp(tempered, axis=0) - jnp.log(q_values.shape[0])
+    loss = temperature * (epsilon + jnp.mean(log_mean_exp))
+    return weights, jnp.squeeze(loss)
+
+
+def kl_penalty_and_dual_loss(kl, alpha, epsilon: float):
+    """alpha-weighted KL for the policy (alpha fixed) and the dual loss for alpha (KL fixed)."""
+    mean_kl = jnp.mean(kl, axis=0)
+    loss_kl = jnp.sum(jax.lax.stop_gradient(alpha) * mean_kl)
+    loss_alpha = jnp.sum(alpha * (epsilon - jax.lax.stop_gradient(mean_kl)))
+    return loss_kl, loss_alpha
+
+
 class Duals(NamedTuple):
     """Lagrange multipliers, softplus space."""
 
@@ -634,9 +731,9 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         S = B * T
         action = batch["action"].reshape(S, -1)
         # Target mixture and critic at the E-step's states s_t plus the few next states that
-        # are not some s_{t+1} (selmo_mjx.value_rows): R = T + 2 rows per trajectory, not 2T.
+        # are not some s_{t+1} (value_rows): R = T + 2 rows per trajectory, not 2T.
         truncation = batch["done"] * (1.0 - batch["terminal"])
-        states, next_rows = selmo_mjx.value_rows(batch["obs"], batch["next_obs"], truncation, one_truncation)
+        states, next_rows = value_rows(batch["obs"], batch["next_obs"], truncation, one_truncation)
         R = states.shape[1]
         rows = states.reshape(B * R, -1)
         t_logits, t_means, t_stds = mixture(nets, target_params, frozen, rows)  # [B R, C(, D)]
@@ -658,7 +755,7 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         # -- critic: Retrace with the target mixture against the stored behaviour mixture --
         obs_n = at_s(rows_n)
         log_pi = mixture_log_prob(action, t_logits, t_means, t_stds)
-        c = args.retrace_lambda * jnp.minimum(1.0, jnp.exp(log_pi - batch["logp"].reshape(-1)))
+        c = trace_coefficients(log_pi - batch["logp"].reshape(-1), args.retrace_lambda)
         q_taken = nets.critic.apply(target_critic_params, obs_n, action)
         g = jax.vmap(retrace_targets, in_axes=(0, 0, 0, 0, 0, 0, None))(
             batch["reward"], batch["terminal"], batch["done"], q_taken.reshape(B, T), v_next.reshape(B, T),
@@ -841,58 +938,6 @@ def make_spec(args: Args, env, skills: Skills) -> Spec:
 
 
 # =============================================================================================
-# Checkpoints (orbax; temp folder renamed when complete, two newest kept)
-# =============================================================================================
-def _ckpt_manager(run_dir: str, create: bool):
-    import orbax.checkpoint as ocp
-
-    return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, "checkpoints")),
-                                 options=ocp.CheckpointManagerOptions(max_to_keep=2, create=create))
-
-
-def save_checkpoint(run_dir: str, step: int, ts: TrainState, meta: dict) -> None:
-    import orbax.checkpoint as ocp
-
-    leaves = {f"{i:05d}": x for i, x in enumerate(jax.tree.leaves(ts)) if x.size}  # orbax skips 0-size
-    with _ckpt_manager(run_dir, create=True) as mgr:
-        mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(leaves), meta=ocp.args.JsonSave(meta)),
-                 force=True)
-        mgr.wait_until_finished()
-    common.write_file_digests(os.path.join(run_dir, "checkpoints", str(step)))  # see selmo_mjx.save_checkpoint
-
-
-def restore_checkpoint(run_dir: str, template: TrainState) -> tuple[TrainState, dict]:
-    """Latest checkpoint shaped like `template`; one-line ValueError if missing or unusable."""
-    import orbax.checkpoint as ocp
-
-    if not os.path.isdir(os.path.join(run_dir, "checkpoints")):
-        raise ValueError(common.no_checkpoint_message(run_dir, "rhpo_mjx.py"))
-    t_leaves, treedef = jax.tree.flatten(template)
-    abstract = {f"{i:05d}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
-                for i, x in enumerate(t_leaves) if x.size}
-    with _ckpt_manager(run_dir, create=False) as mgr:
-        step = mgr.latest_step()
-        if step is None:
-            raise ValueError(common.no_checkpoint_message(run_dir, "rhpo_mjx.py"))
-        problem = common.file_digest_problem(os.path.join(run_dir, "checkpoints", str(step)))
-        if problem:
-            raise ValueError(f"checkpoint {run_dir}/checkpoints/{step} is damaged ({problem}); "
-                             "delete that folder to fall back to the previous one")
-        try:
-            out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
-                                                            meta=ocp.args.JsonRestore()))
-        except Exception as e:  # orbax/tensorstore raise many types; all mean the same here
-            msg = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
-            raise ValueError(f"checkpoint {run_dir}/checkpoints/{step} is damaged or from another config "
-                             f"({type(e).__name__}: {msg})") from None
-    leaves = [out["state"][f"{i:05d}"] if x.size else x for i, x in enumerate(t_leaves)]
-    for got, want in zip(leaves, t_leaves):
-        if got.shape != want.shape or got.dtype != want.dtype:
-            raise ValueError(f"checkpoint {run_dir}/checkpoints/{step} does not match this config")
-    return jax.tree.unflatten(treedef, leaves), out["meta"]
-
-
-# =============================================================================================
 # Training loop
 # =============================================================================================
 def _resume_args(cli: Args) -> Args:
@@ -972,7 +1017,7 @@ def train(args: Args, progress: bool = True) -> str:
                 rows=[[] for _ in seed_args],
                 eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 7)).tolist())
     if resuming:
-        ts, saved = restore_checkpoint(run_dirs[0], ts)
+        ts, saved = common.restore_checkpoint(run_dirs[0], ts, "rhpo_mjx.py")
         host.update(saved, episodes=[saved["episodes"]], rows=[saved["rows"]])
         if _tree_digest(jax.tree.map(lambda x: x[0], ts.frozen)) != _tree_digest(skills[0].params):
             raise ValueError(f"the bank's snapshots {list(skills[0].indices)} differ from the skills {run_dirs[0]} "
@@ -1026,7 +1071,7 @@ def train(args: Args, progress: bool = True) -> str:
     def save(it):
         for i, run_dir in enumerate(run_dirs):
             meta = dict(host, episodes=host["episodes"][i], rows=host["rows"][i])
-            save_checkpoint(run_dir, it, seed_state(ts, i, args.num_envs), meta)
+            common.save_checkpoint(run_dir, it, seed_state(ts, i, args.num_envs), meta)
         last_save[0] = time.time()
 
     start_iteration = host["iteration"]

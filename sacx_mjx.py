@@ -18,7 +18,8 @@ intention's policy head and Q head learn off-policy from that replay on its own 
 MPO rather than SAC's entropy-regularised policy step: the project's other scripts (selmo_mjx.py,
 rhpo_mjx.py) use MPO, so the comparison in the RHPO figure differs only in what it should (hand-
 designed auxiliary rewards vs. SelMo skills), not in the policy optimiser. The loss, Retrace and the
-Gaussian math are selmo_mjx.py's own functions, vmapped over intentions, not a copy.
+Gaussian math are a copy of selmo_mjx.py's, vmapped over intentions (a standalone file; the copies are
+kept equal by tests/test_mpo_copies.py).
 
 Networks (the SelMo sizes, DESIGN.md; heads per intention on a shared torso, as in SAC-X):
   policy: obs in [-1, 1] -> FC256 elu FC256 elu (shared) -> per intention FC128 -> Gaussian head
@@ -55,10 +56,9 @@ import os
 import sys
 import time
 import warnings
-from typing import Literal, Optional
+from typing import Literal, NamedTuple, Optional
 
 import flax.linen as nn
-import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -67,8 +67,6 @@ import tyro
 
 import common
 import envs
-# The MPO loss, Retrace and the Gaussian math are SelMo's: one implementation, tested in tests/test_selmo.py.
-from selmo_mjx import clip_duals, gaussian_log_prob, init_duals, mpo_loss, retrace_targets, trace_coefficients
 
 
 @dataclasses.dataclass(frozen=True)
@@ -344,6 +342,147 @@ def normaliser(obs_bounds):
         return jnp.clip(2.0 * (obs - low) / (high - low) - 1.0, -1.0, 1.0)
 
     return normalise
+
+
+# ================================================================================================
+# Losses: Gaussian math, Retrace, decoupled MPO (the same formulas as selmo_mjx.py's; tests/test_mpo_copies.py)
+# ================================================================================================
+def gaussian_log_prob(x, mean, std):
+    """Log density of a diagonal Gaussian: the per-dimension terms summed over the last axis."""
+    return jnp.sum(-0.5 * jnp.square((x - mean) / std) - jnp.log(std) - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
+
+
+def gaussian_kl(mean_p, std_p, mean_q, std_q):
+    """Per-dimension KL(N(mean_p, std_p) || N(mean_q, std_q))."""
+    return jnp.log(std_q / std_p) + (jnp.square(std_p) + jnp.square(mean_p - mean_q)) / (2.0 * jnp.square(std_q)) - 0.5
+
+
+def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount):
+    """Retrace Q targets of one trajectory (all inputs [T]), computed backwards.
+
+    G_{T-1} = r + g (1 - term) V(s'_{T-1})
+    G_t     = r_t + g (1 - term_t) [V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1}))]
+
+    `v_next[t]` = E_pi Q_target(s'_t, .) at the TRUE next observation; `q_taken[t]` = Q_target(s_t,
+    a_t); `c[t]` = lambda min(1, pi/mu) at step t; `episode_end[t]` = the episode ended at step t
+    (termination or truncation): s_{t+1} then belongs to a new episode, so the trace is cut there.
+    Terminal steps never bootstrap; truncated ones bootstrap from V(s'_t).
+
+    The recursion is affine, G_t = a_t + b_t G_{t+1} (G_T = 0), so it runs as a parallel scan over
+    the composed maps in log2(T) rounds: a sequential lax.scan cost T rounds of tiny kernels, most
+    of the critic step's launches on a GPU (profile in BENCHMARKS.md).
+    """
+    shift = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])  # noqa: E731  (x_{t+1}, 0 at T)
+    keep = discount * (1.0 - terminal)
+    b = keep * (1.0 - episode_end) * shift(c)
+    a = reward + keep * v_next - b * shift(q_taken)
+
+    def compose(later, earlier):  # (f_t o f_{t+1} o ...)(x) = a + b x
+        return earlier[0] + earlier[1] * later[0], earlier[1] * later[1]
+
+    return jax.lax.associative_scan(compose, (a, b), reverse=True)[0]
+
+
+def trace_coefficients(log_rho, retrace_lambda: float):
+    """Retrace's truncated importance weights c = lambda * min(1, pi(a|s) / mu(a|s))."""
+    return retrace_lambda * jnp.minimum(1.0, jnp.exp(log_rho))
+
+
+class Duals(NamedTuple):
+    """MPO Lagrange multipliers in softplus space (acme's MPOParams)."""
+
+    log_temperature: jax.Array  # [1]
+    log_alpha_mean: jax.Array  # [D] per-dim, else [1]
+    log_alpha_stddev: jax.Array  # [D] per-dim, else [1]
+    log_penalty_temperature: jax.Array  # [1] (unused without action penalisation)
+
+
+def init_duals(args: Args, action_size: int) -> Duals:
+    """One intention's duals (the learner tiles them over intentions)."""
+    d = action_size if args.per_dim_constraining else 1
+    return Duals(
+        jnp.full((1,), args.init_log_temperature, jnp.float32),
+        jnp.full((d,), args.init_log_alpha_mean, jnp.float32),
+        jnp.full((d,), args.init_log_alpha_stddev, jnp.float32),
+        jnp.full((1,), args.init_log_temperature, jnp.float32),
+    )
+
+
+_MPO_EPS = 1e-8
+_MIN_LOG_DUAL = -18.0
+
+
+def dual_value(x):
+    """A dual variable (temperature or KL multiplier) from its unconstrained parameter."""
+    return jax.nn.softplus(x) + _MPO_EPS
+
+
+def e_step_weights_and_temperature_loss(q_values, epsilon: float, temperature):
+    """Non-parametric E-step: weights softmax(Q / eta) over the N samples ([N, S]) and the
+    temperature dual eta * (epsilon + mean_S log mean_N exp(Q / eta)); its gradient in eta is
+    epsilon - KL(weights || uniform), so eta rises while the E-step moves too far."""
+    tempered = jax.lax.stop_gradient(q_values) / temperature
+    weights = jax.lax.stop_gradient(jax.nn.softmax(tempered, axis=0))
+    log_mean_exp = jax.scipy.special.logsumexp(tempered, axis=0) - jnp.log(q_values.shape[0])
+    loss = temperature * (epsilon + jnp.mean(log_mean_exp))
+    return weights, jnp.squeeze(loss)
+
+
+def kl_penalty_and_dual_loss(kl, alpha, epsilon: float):
+    """alpha-weighted KL for the policy (alpha fixed) and the dual loss for alpha (KL fixed)."""
+    mean_kl = jnp.mean(kl, axis=0)
+    loss_kl = jnp.sum(jax.lax.stop_gradient(alpha) * mean_kl)
+    loss_alpha = jnp.sum(alpha * (epsilon - jax.lax.stop_gradient(mean_kl)))
+    return loss_kl, loss_alpha
+
+
+def mpo_loss(duals: Duals, online_mean, online_std, target_mean, target_std, actions, q_values, args: Args):
+    """Decoupled Gaussian MPO (Abdolmaleki et al. 2018, acme's layout).
+
+    online_*/target_*: [S, D]; actions sampled from the target policy [N, S, D]; q_values [N, S].
+    The online policy is split into N(online_mean, target_std) (trained by the mean-KL) and
+    N(target_mean, online_std) (trained by the stddev-KL), each fitted to the E-step weights.
+    """
+    temperature = dual_value(duals.log_temperature)
+    alpha_mean, alpha_std = dual_value(duals.log_alpha_mean), dual_value(duals.log_alpha_stddev)
+    weights, loss_temperature = e_step_weights_and_temperature_loss(q_values, args.epsilon, temperature)
+    kl_q = jnp.sum(weights * jnp.log(q_values.shape[0] * weights + 1e-8), axis=0)  # diagnostics
+    if args.action_penalization:
+        # MO-MPO: a second objective, -|a - clip(a)|, with its own temperature, weights added.
+        cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)
+        pen_w, pen_loss = e_step_weights_and_temperature_loss(cost, args.epsilon_penalty, dual_value(duals.log_penalty_temperature))
+        weights = weights + pen_w
+        loss_temperature = loss_temperature + pen_loss
+
+    def cross_entropy(mean, std):
+        log_prob = gaussian_log_prob(actions, mean, std)  # [N, S]
+        return jnp.mean(-jnp.sum(weights * log_prob, axis=0))
+
+    loss_policy = cross_entropy(online_mean, target_std) + cross_entropy(target_mean, online_std)
+    kl_mean = gaussian_kl(target_mean, target_std, online_mean, target_std)  # [S, D]
+    kl_std = gaussian_kl(target_mean, target_std, target_mean, online_std)
+    if not args.per_dim_constraining:
+        kl_mean, kl_std = kl_mean.sum(-1, keepdims=True), kl_std.sum(-1, keepdims=True)
+    loss_kl_mean, loss_alpha_mean = kl_penalty_and_dual_loss(kl_mean, alpha_mean, args.epsilon_mean)
+    loss_kl_std, loss_alpha_std = kl_penalty_and_dual_loss(kl_std, alpha_std, args.epsilon_stddev)
+    loss = loss_policy + loss_kl_mean + loss_kl_std + loss_alpha_mean + loss_alpha_std + loss_temperature
+    stats = {
+        "mpo/temperature": jnp.mean(temperature),
+        "mpo/alpha_mean": jnp.mean(alpha_mean),
+        "mpo/alpha_stddev": jnp.mean(alpha_std),
+        "mpo/kl_q_rel": jnp.mean(kl_q) / args.epsilon,
+        "mpo/kl_mean_rel": jnp.mean(kl_mean) / args.epsilon_mean,
+        "mpo/kl_stddev_rel": jnp.mean(kl_std) / args.epsilon_stddev,
+        "mpo/pi_stddev": jnp.mean(online_std),
+        "mpo/q_min": jnp.mean(jnp.min(q_values, axis=0)),
+        "mpo/q_max": jnp.mean(jnp.max(q_values, axis=0)),
+        "losses/policy_loss": loss_policy,
+    }
+    return loss, stats
+
+
+def clip_duals(duals: Duals) -> Duals:
+    return jax.tree.map(lambda x: jnp.maximum(x, _MIN_LOG_DUAL), duals)
 
 
 # ================================================================================================
@@ -680,51 +819,6 @@ def graph_key(args: Args) -> Args:
 
 
 # ================================================================================================
-# Checkpoints and CSV
-# ================================================================================================
-CHECKPOINT = "checkpoint.msgpack"
-
-
-def save_checkpoint(run_dir, state, meta):
-    """Full state (learner, replay, envs, scheduler, key) + meta in one flax-serialized file,
-    replaced atomically (a crash leaves the previous checkpoint)."""
-    # Leaves in tree order (mjx.Data is not a flax-serializable node); the template restores the tree.
-    leaves = jax.device_get(jax.tree.leaves(state))
-    tree = {"meta": json.dumps(meta), "leaves": {f"{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}}
-    common.atomic_write_bytes(os.path.join(run_dir, CHECKPOINT), flax.serialization.msgpack_serialize(tree))
-
-
-def _read_checkpoint(run_dir):
-    path = os.path.join(run_dir, CHECKPOINT)
-    if not os.path.exists(path) and os.path.exists(os.path.join(run_dir, "config.json")):
-        raise FileNotFoundError(common.no_checkpoint_message(run_dir, "sacx_mjx.py"))
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no checkpoint at {path}: pass a run directory that sacx_mjx.py wrote")
-    try:
-        with open(path, "rb") as f:
-            return path, flax.serialization.msgpack_restore(f.read())
-    except Exception as e:  # msgpack raises several types for a truncated or corrupted file
-        raise ValueError(f"{path} is damaged ({type(e).__name__}); resume from an intact run or start anew") from None
-
-
-def load_meta(run_dir):
-    return json.loads(_read_checkpoint(run_dir)[1]["meta"])
-
-
-def load_checkpoint(run_dir, template):
-    path, tree = _read_checkpoint(run_dir)
-    refs, treedef = jax.tree.flatten(template)
-    leaves = [tree["leaves"][k] for k in sorted(tree["leaves"])]
-    other = "written by another config or version of sacx_mjx.py; start a new run"
-    if len(leaves) != len(refs):
-        raise ValueError(f"{path}: {len(leaves)} arrays, but this config's state has {len(refs)} ({other})")
-    for i, (ref, x) in enumerate(zip(refs, leaves)):
-        if x.shape != ref.shape or x.dtype != ref.dtype:
-            raise ValueError(f"{path}: array {i} is {x.shape} {x.dtype}, expected {ref.shape} {ref.dtype} ({other})")
-    return jax.tree.unflatten(treedef, [jnp.asarray(x) for x in leaves]), json.loads(tree["meta"])
-
-
-# ================================================================================================
 # Training loop
 # ================================================================================================
 def seed_state(state, i: int, num_envs: int):
@@ -744,15 +838,19 @@ def train(args: Args) -> str:
     from tqdm import tqdm
 
     if args.resume:
-        meta = load_meta(args.resume)
-        args = dataclasses.replace(args_from_config(meta["args"]), total_env_steps=args.total_env_steps,
-                                   checkpoint_every_s=args.checkpoint_every_s, track=args.track, resume=args.resume)
+        path = os.path.join(args.resume, "config.json")
+        if not os.path.exists(path):
+            raise ValueError(f"{args.resume} has no config.json: pass a run directory that sacx_mjx.py wrote")
+        common.latest_checkpoint(args.resume, "sacx_mjx.py")  # none (or the old format): say so before building
+        with open(path) as f:
+            saved = args_from_config(json.load(f))
+        args = dataclasses.replace(saved, total_env_steps=args.total_env_steps, checkpoint_every_s=args.checkpoint_every_s,
+                                   track=args.track, resume=args.resume)
         run_dirs = [args.resume]
     else:
         stamp = int(time.time())
         run_dirs = [os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{args.seed + i}__{stamp}")
                     for i in range(args.num_seeds)]
-        meta = None
     validate_args(args)
     fns = build(graph_key(args))  # unknown env or task -> ValueError, before a run directory is made
     spec, k = fns["spec"], fns["learner_steps"]
@@ -767,8 +865,8 @@ def train(args: Args) -> str:
     steps_per_iter = args.num_envs * args.traj_len  # per seed
     total_iters = math.ceil(args.total_env_steps / steps_per_iter)
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
-    if meta is not None:  # the template is shapes only: no second replay on the device
-        state, meta = load_checkpoint(run_dirs[0], jax.eval_shape(fns["init_state"], keys))
+    if args.resume:  # the template is shapes only: no second replay on the device
+        state, meta = common.restore_checkpoint(run_dirs[0], jax.eval_shape(fns["init_state"], keys), "sacx_mjx.py")
         it, env_steps, episodes = meta["iteration"], meta["env_steps"], [meta["episodes"]]
         wall_offset, rows, eval_key = meta["wall_time"], [meta["eval_rows"]], jnp.asarray(meta["eval_key"], jnp.uint32)
         last_eval = meta["last_eval"]
@@ -778,8 +876,7 @@ def train(args: Args) -> str:
         episodes, rows = [0] * args.num_seeds, [[] for _ in seed_args]
         eval_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 12345)
         for run_dir, a in zip(run_dirs, seed_args):
-            with open(os.path.join(run_dir, "config.json"), "w") as f:
-                json.dump(dataclasses.asdict(a), f, indent=1)
+            common.atomic_write_text(os.path.join(run_dir, "config.json"), json.dumps(dataclasses.asdict(a), indent=1))
 
     if args.track:  # before the SummaryWriter, so that W&B patches it (CleanRL's order)
         import wandb
@@ -796,8 +893,9 @@ def train(args: Args) -> str:
 
     def checkpoint():
         for i, (run_dir, a) in enumerate(zip(run_dirs, seed_args)):
-            save_checkpoint(
+            common.save_checkpoint(
                 run_dir,
+                it,
                 seed_state(state, i, args.num_envs),
                 {
                     "args": dataclasses.asdict(a),

@@ -51,10 +51,8 @@ import envs  # noqa: E402,F401  (sets XLA's CPU flag where this jaxlib knows it;
 
 import dataclasses
 import functools
-import hashlib
 import json
 import math
-import subprocess
 import time
 from typing import Any, NamedTuple, Optional, Sequence
 
@@ -65,6 +63,7 @@ import numpy as np
 import optax
 
 import common
+from common import export_bank, load_bank  # noqa: F401  (the bank's readers, as the docs name them)
 
 
 # =============================================================================================
@@ -1084,293 +1083,6 @@ def reward_dim_weights(args: Args, env) -> np.ndarray:
 
 
 # =============================================================================================
-# Snapshot bank: a directory of stacked-parameter chunks and one atomically replaced manifest
-# =============================================================================================
-BANK_FORMAT = "selmo-mjx-snapshot-bank"
-BANK_VERSION = 1
-_MANIFEST = "manifest.json"
-
-
-class BankError(ValueError):
-    """A snapshot bank that cannot be used (missing, damaged, wrong env)."""
-
-
-class Bank(NamedTuple):
-    """A whole bank in memory: `params` is the policy param tree with a leading snapshot axis."""
-
-    params: Any
-    episodes: np.ndarray  # [S] completed episodes when each snapshot was taken
-    wall_times: np.ndarray  # [S] seconds of training (over resumes) at each snapshot
-    env: str
-    obs_low: np.ndarray
-    obs_high: np.ndarray
-    config: dict
-    code_version: str
-    meta: dict  # the full manifest minus the chunk list
-
-    @property
-    def obs_bounds(self):
-        return self.obs_low, self.obs_high
-
-    def __len__(self):
-        return len(self.episodes)
-
-
-def code_version() -> str:
-    """Git commit of this file's repository (+'-dirty'), or a hash of this file outside git."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    try:
-        sha = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True,
-                             timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--", os.path.basename(__file__)],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return sha + ("-dirty" if dirty else "")
-    except Exception:
-        with open(os.path.abspath(__file__), "rb") as f:
-            return "file-sha256:" + hashlib.sha256(f.read()).hexdigest()[:16]
-
-
-def _read_manifest(path: str) -> dict:
-    mpath = os.path.join(path, _MANIFEST)
-    if not os.path.isdir(path) or not os.path.exists(mpath):
-        raise BankError(f"no snapshot bank at {path}: pass the bank folder a selmo_mjx.py run wrote (runs/<run>/bank)")
-    try:
-        with open(mpath) as f:
-            manifest = json.load(f)
-    except (OSError, ValueError) as e:
-        raise BankError(f"snapshot bank {path} is damaged ({_MANIFEST} unreadable: {e}); restore it from an intact copy") from None
-    if manifest.get("format") != BANK_FORMAT or manifest.get("format_version") != BANK_VERSION:
-        raise BankError(f"{path} is not a version-{BANK_VERSION} {BANK_FORMAT} (got format "
-                        f"{manifest.get('format')!r} v{manifest.get('format_version')!r})")
-    return manifest
-
-
-def bank_create(path: str, env: str, obs_bounds, config: dict, version: Optional[str] = None, extra: Optional[dict] = None) -> None:
-    """Start an empty bank at `path` (refuses to overwrite one)."""
-    if os.path.exists(os.path.join(path, _MANIFEST)):
-        raise BankError(f"a snapshot bank already exists at {path}; pick another path or delete it")
-    os.makedirs(path, exist_ok=True)
-    manifest = dict(format=BANK_FORMAT, format_version=BANK_VERSION, env=env,
-                    obs_low=np.asarray(obs_bounds[0], np.float64).tolist(),
-                    obs_high=np.asarray(obs_bounds[1], np.float64).tolist(),
-                    obs_normaliser="fixed env bounds -> [-1, 1], clipped", config=config,
-                    code_version=version or code_version(), created=time.time(), chunks=[], **(extra or {}))
-    common.atomic_write_bytes(os.path.join(path, _MANIFEST), json.dumps(manifest).encode())
-
-
-def bank_append(path: str, stacked_params, episodes: Sequence[int], wall_times: Sequence[float]) -> int:
-    """Append snapshots (params with a leading axis of len(episodes)); returns the bank size.
-
-    The chunk is written first (atomically), then the manifest that lists it (atomically): a crash
-    leaves at worst an unlisted chunk file, never a bank that loads wrong.
-    """
-    from flax import serialization
-
-    manifest = _read_manifest(path)
-    n = len(episodes)
-    leaves = jax.tree.leaves(stacked_params)
-    if not leaves or any(np.shape(x)[0] != n for x in leaves) or len(wall_times) != n:
-        raise ValueError("bank_append: every param leaf needs a leading axis of len(episodes) == len(wall_times)")
-    data = serialization.msgpack_serialize(jax.tree.map(np.asarray, stacked_params))
-    name = f"chunk_{len(manifest['chunks']):06d}_{os.getpid()}_{time.time_ns()}.msgpack"
-    common.atomic_write_bytes(os.path.join(path, name), data)
-    manifest["chunks"].append(dict(file=name, sha256=hashlib.sha256(data).hexdigest(), bytes=len(data),
-                                   episodes=[int(e) for e in episodes], wall_times=[float(w) for w in wall_times]))
-    common.atomic_write_bytes(os.path.join(path, _MANIFEST), json.dumps(manifest).encode())
-    return sum(len(c["episodes"]) for c in manifest["chunks"])
-
-
-def bank_truncate(path: str, num_snapshots: int) -> None:
-    """Keep only the first `num_snapshots` snapshots (chunk granularity; used on resume).
-
-    The kept chunks are checked against their checksums first (a damaged bank is refused before
-    any training would append to it), and afterwards the chunk and temporary files the manifest
-    no longer lists are deleted: the snapshots taken after the checkpoint, and a chunk written
-    just before a kill that never got into the manifest.
-    """
-    manifest = _read_manifest(path)
-    kept, total = [], 0
-    for c in manifest["chunks"]:
-        if total + len(c["episodes"]) > num_snapshots:
-            break
-        kept.append(c)
-        total += len(c["episodes"])
-    if total != num_snapshots:
-        raise BankError(f"bank {path} cannot be cut at {num_snapshots} snapshots (chunk boundary)")
-    for c in kept:
-        _chunk_bytes(path, c)
-    manifest["chunks"] = kept
-    common.atomic_write_bytes(os.path.join(path, _MANIFEST), json.dumps(manifest).encode())
-    listed = {c["file"] for c in kept}
-    for name in os.listdir(path):  # only names this module writes: chunk_*.msgpack and their temporaries
-        ours = (name.startswith("chunk_") and name.endswith(".msgpack")) or name.startswith((".chunk_", f".{_MANIFEST}."))
-        if ours and name not in listed:
-            os.remove(os.path.join(path, name))
-
-
-def _chunk_bytes(path: str, c: dict) -> bytes:
-    """The bytes of the manifest's chunk entry `c`; a one-line BankError if missing or damaged."""
-    try:
-        with open(os.path.join(path, c["file"]), "rb") as f:
-            data = f.read()
-    except OSError:
-        raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} missing); "
-                        "restore it from an intact copy or re-export") from None
-    if len(data) != c["bytes"] or hashlib.sha256(data).hexdigest() != c["sha256"]:
-        raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} fails its checksum); "
-                        "restore it from an intact copy or re-export")
-    return data
-
-
-def bank_size(path: str) -> int:
-    return sum(len(c["episodes"]) for c in _read_manifest(path)["chunks"])
-
-
-def load_bank(path: str, expected_env: Optional[str] = None) -> Bank:
-    """The whole bank with stacked params (numpy); refuses a damaged bank or the wrong env."""
-    from flax import serialization
-
-    manifest = _read_manifest(path)
-    if expected_env is not None and manifest["env"] != expected_env:
-        raise BankError(f"snapshot bank {path} holds {manifest['env']!r} policies, not {expected_env!r}: "
-                        f"pass a bank trained on {expected_env}")
-    chunks, structure = [], None
-    for c in manifest["chunks"]:
-        tree = serialization.msgpack_restore(_chunk_bytes(path, c))
-        shapes = jax.tree.map(lambda x: x.shape[1:], tree)
-        if structure is None:
-            structure = shapes
-        elif jax.tree.structure(shapes) != jax.tree.structure(structure) or jax.tree.leaves(shapes) != jax.tree.leaves(structure):
-            raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} has other parameter shapes)")
-        chunks.append(tree)
-    params = None
-    if chunks:
-        params = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *chunks)
-    episodes = np.asarray([e for c in manifest["chunks"] for e in c["episodes"]], np.int64)
-    wall = np.asarray([w for c in manifest["chunks"] for w in c["wall_times"]], np.float64)
-    meta = {k: v for k, v in manifest.items() if k != "chunks"}
-    return Bank(params, episodes, wall, manifest["env"], np.asarray(manifest["obs_low"], np.float32),
-                np.asarray(manifest["obs_high"], np.float32), manifest["config"], manifest["code_version"], meta)
-
-
-def export_bank(src: str, dst: str, stride: Optional[int] = None, episode_range: Optional[tuple] = None,
-                indices: Optional[Sequence[int]] = None) -> Bank:
-    """Write a smaller bank at `dst` (one chunk) holding chosen snapshots of `src`.
-
-    Selection, applied in this order: `indices` (snapshot positions), `episode_range` = (lo, hi)
-    inclusive on episode counts (None for an open end), then every `stride`-th of what is left.
-    """
-    bank = load_bank(src)
-    sel = np.arange(len(bank))
-    if indices is not None:
-        indices = np.asarray(indices, np.int64)
-        if indices.size and (indices.min() < -len(bank) or indices.max() >= len(bank)):
-            raise BankError(f"export_bank: indices out of range for a bank of {len(bank)} snapshots")
-        sel = sel[indices]
-    if episode_range is not None:
-        lo, hi = episode_range
-        ep = bank.episodes[sel]
-        keep = np.ones(sel.shape, bool)
-        if lo is not None:
-            keep &= ep >= lo
-        if hi is not None:
-            keep &= ep <= hi
-        sel = sel[keep]
-    if stride is not None:
-        if stride <= 0:
-            raise BankError(f"export_bank: stride must be positive, got {stride}")
-        sel = sel[::stride]
-    if sel.size == 0:
-        raise BankError("export_bank: the selection is empty")
-    extra = {k: v for k, v in bank.meta.items() if k not in ("format", "format_version", "env", "obs_low", "obs_high",
-                                                               "obs_normaliser", "config", "code_version", "created")}
-    extra.update(exported_from=os.path.abspath(src), source_indices=sel.tolist())
-    bank_create(dst, bank.env, bank.obs_bounds, bank.config, bank.code_version, extra)
-    bank_append(dst, jax.tree.map(lambda x: x[sel], bank.params), bank.episodes[sel], bank.wall_times[sel])
-    return load_bank(dst)
-
-
-# =============================================================================================
-# Checkpoints: orbax, full train state (params, optimisers, duals, replays, env, RNG) + host meta
-# =============================================================================================
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be restored."""
-
-
-def _ckpt_manager(run_dir: str, create: bool):
-    import orbax.checkpoint as ocp
-
-    return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, "checkpoints")),
-                                 options=ocp.CheckpointManagerOptions(max_to_keep=2, create=create))
-
-
-@jax.jit
-def _checksums(leaves):
-    """A wrapping uint32 sum of every leaf's bits: orbax stores no checksum, and a flipped bit in
-    a replay or in params would otherwise restore silently."""
-
-    def one(x):
-        if x.dtype == jnp.bool_:
-            u = x.astype(jnp.uint32)
-        elif x.dtype.itemsize == 4:
-            u = jax.lax.bitcast_convert_type(x, jnp.uint32)
-        else:
-            u = jax.lax.bitcast_convert_type(x, jnp.dtype(f"uint{8 * x.dtype.itemsize}")).astype(jnp.uint32)
-        return jnp.sum(u, dtype=jnp.uint32)
-
-    return [one(x) for x in leaves]
-
-
-def save_checkpoint(run_dir: str, step: int, ts: TrainState, meta: dict) -> None:
-    """Orbax writes into a temp folder and renames it when complete, so a crash never leaves a
-    half checkpoint that restores; the two newest are kept."""
-    import orbax.checkpoint as ocp
-
-    # Zero-size leaves (unused mjx.Data fields) cannot be saved; restore rebuilds them.
-    leaves = {f"{i:05d}": x for i, x in enumerate(jax.tree.leaves(ts)) if x.size}
-    meta = {**meta, "checksums": [int(c) for c in jax.device_get(_checksums(list(leaves.values())))]}
-    with _ckpt_manager(run_dir, create=True) as mgr:
-        mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(leaves), meta=ocp.args.JsonSave(meta)), force=True)
-        mgr.wait_until_finished()
-    # Every file's sha256, so that restore refuses a damaged checkpoint before orbax reads it: a
-    # failed orbax read raises one error but leaves thousands of lines of asyncio/TensorStore
-    # tracebacks on the terminal as the rest of its reads fail after it.
-    common.write_file_digests(os.path.join(run_dir, "checkpoints", str(step)))
-
-
-def restore_checkpoint(run_dir: str, template: TrainState) -> tuple[TrainState, dict]:
-    """Latest checkpoint of `run_dir`, shaped like `template`; a one-line CheckpointError if not."""
-    import orbax.checkpoint as ocp
-
-    if not os.path.isdir(os.path.join(run_dir, "checkpoints")):
-        raise CheckpointError(common.no_checkpoint_message(run_dir, "selmo_mjx.py"))
-    t_leaves, treedef = jax.tree.flatten(template)
-    abstract = {f"{i:05d}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
-                for i, x in enumerate(t_leaves) if x.size}
-    with _ckpt_manager(run_dir, create=False) as mgr:
-        step = mgr.latest_step()
-        if step is None:
-            raise CheckpointError(common.no_checkpoint_message(run_dir, "selmo_mjx.py"))
-        problem = common.file_digest_problem(os.path.join(run_dir, "checkpoints", str(step)))
-        if problem:
-            raise CheckpointError(f"checkpoint {run_dir}/checkpoints/{step} is damaged ({problem}); "
-                                  "delete that folder to fall back to the previous one")
-        try:
-            out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
-        except Exception as e:  # orbax/tensorstore raise many types; all mean the same to a user
-            msg = (str(e).splitlines() or [""])[0][:80]
-            raise CheckpointError(f"checkpoint {run_dir}/checkpoints/{step} is damaged or from another config "
-                                  f"({type(e).__name__}: {msg}); delete that folder to fall back to the previous one") from None
-    stored = [out["state"][k] for k in abstract]
-    meta = dict(out["meta"])
-    if [int(c) for c in jax.device_get(_checksums(stored))] != meta.pop("checksums", None):
-        raise CheckpointError(f"checkpoint {run_dir}/checkpoints/{step} is damaged (checksum mismatch); "
-                              "delete that folder to fall back to the previous one")
-    leaves = [out["state"][f"{i:05d}"] if x.size else x for i, x in enumerate(t_leaves)]
-    return jax.tree.unflatten(treedef, leaves), meta
-
-
-# =============================================================================================
 # Training loop
 # =============================================================================================
 def args_from_config(config: dict) -> Args:
@@ -1385,7 +1097,7 @@ def args_from_config(config: dict) -> Args:
 def _resume_args(cli: Args) -> Args:
     path = os.path.join(cli.resume, "config.json")
     if not os.path.exists(path):
-        raise CheckpointError(f"{cli.resume} has no config.json: pass a run directory that selmo_mjx.py wrote")
+        raise common.CheckpointError(f"{cli.resume} has no config.json: pass a run directory that selmo_mjx.py wrote")
     with open(path) as f:
         args = args_from_config(json.load(f))
     default = Args()
@@ -1418,7 +1130,7 @@ def evaluate_snapshots(env, obs_bounds, params, key, num_rollouts: int, snapshot
 
 def evaluate_run(run_dir: str, args: Args) -> dict:
     """Evaluate a run's whole bank: writes timeline.csv, timeline.png (and videos) into run_dir."""
-    bank = load_bank(os.path.join(run_dir, "bank"))
+    bank = common.load_bank(os.path.join(run_dir, "bank"))
     saved = args_from_config(bank.config)
     saved = dataclasses.replace(saved, num_devices=0)  # evaluation runs on one device; any machine will do
     env, _ = get_learner(saved)  # the training run's env object: its compiled evaluator is reused
@@ -1435,7 +1147,7 @@ def evaluate_run(run_dir: str, args: Args) -> dict:
     return results
 
 
-def write_videos(run_dir: str, env, bank: "Bank", results: dict, args: Args) -> list[str]:
+def write_videos(run_dir: str, env, bank: common.Bank, results: dict, args: Args) -> list[str]:
     """mp4 of each chosen snapshot (policy mean, one episode) and a labelled side-by-side montage."""
     chosen = common.select_snapshots(bank.episodes, results, args.video_at_episodes, args.video_best_on)
     if not chosen:  # nothing asked for: the start, the middle and the end of the run
@@ -1541,10 +1253,10 @@ def train(args: Args, progress: bool = True) -> str:
     ts = jax.device_put(learner.init(jax.random.PRNGKey(args.seed)), learner.sharding)
     host = dict(iteration=0, episodes=0, env_steps=0, wall_time=0.0, bank_count=0, last_snapshot_episodes=-1)
     if resuming:
-        ts, host = restore_checkpoint(run_dir, ts)
-        bank_truncate(bank_path, host["bank_count"])  # drop snapshots taken after that checkpoint
+        ts, host = common.restore_checkpoint(run_dir, ts, "selmo_mjx.py")
+        common.bank_truncate(bank_path, host["bank_count"])  # drop snapshots taken after that checkpoint
     else:
-        bank_create(bank_path, args.env, env.observation_bounds, config)
+        common.bank_create(bank_path, args.env, env.observation_bounds, config, common.code_version(__file__))
 
     if args.track:
         import wandb
@@ -1568,7 +1280,7 @@ def train(args: Args, progress: bool = True) -> str:
 
     def snapshot(ts):
         params = jax.tree.map(lambda x: np.asarray(x)[None], jax.device_get(ts.policy_params))
-        host["bank_count"] = bank_append(bank_path, params, [host["episodes"]], [host["wall_time"]])
+        host["bank_count"] = common.bank_append(bank_path, params, [host["episodes"]], [host["wall_time"]])
         host["last_snapshot_episodes"] = host["episodes"]
         if args.eval_every_snapshots and (host["bank_count"] - 1) % args.eval_every_snapshots == 0:
             # One snapshot per job (chunk 1): one compiled evaluator for the whole run.
@@ -1581,7 +1293,7 @@ def train(args: Args, progress: bool = True) -> str:
     last_checkpoint = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
 
     def checkpoint(ts):
-        save_checkpoint(run_dir, host["iteration"], ts, host)
+        common.save_checkpoint(run_dir, host["iteration"], ts, host)
         last_checkpoint[0] = time.time()
 
     # The bar shows at once what runs until the first iteration reports (minutes on a CPU).

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import common
 import rhpo_mjx as rh
 import selmo_mjx
 from same_seed import assert_same_seed
@@ -161,8 +162,8 @@ def test_interval_sampling():
 
 def _write_bank(path, env="jaco", n=31, spacing=100):
     low, high = -np.ones(OBS), np.ones(OBS)
-    selmo_mjx.bank_create(str(path), env, (low, high), {"policy_init_scale": 0.7, "policy_min_scale": 1e-6}, version="test")
-    selmo_mjx.bank_append(str(path), _random_snapshots(n), [i * spacing for i in range(n)], [float(i) for i in range(n)])
+    common.bank_create(str(path), env, (low, high), {"policy_init_scale": 0.7, "policy_min_scale": 1e-6}, version="test")
+    common.bank_append(str(path), _random_snapshots(n), [i * spacing for i in range(n)], [float(i) for i in range(n)])
     return str(path)
 
 
@@ -175,7 +176,7 @@ def test_load_skills_from_bank_and_run_dir(bank):
     args = rh.Args(bank=os.path.dirname(bank), phase="early", early=(0, 1000), num_skills=3, seed=4)
     skills = rh.load_skills(args, OBS, ACT)  # a run directory resolves to its bank/
     assert skills.num == 3 and all(0 <= e < 1000 for e in skills.episodes)
-    full = selmo_mjx.load_bank(bank)
+    full = common.load_bank(bank)
     for x, y in zip(jax.tree.leaves(skills.params), jax.tree.leaves(full.params)):
         np.testing.assert_array_equal(x, y[list(skills.indices)])
     assert rh.load_skills(dataclasses.replace(args, bank=os.path.join(bank, "manifest.json")), OBS, ACT).indices == skills.indices
@@ -217,7 +218,7 @@ def test_resume_of_a_run_without_a_checkpoint_says_what_happened(tmp_path):
     for stage in ("no folder", "an unfinished save"):
         with pytest.raises(ValueError, match="holds no complete checkpoint: the run stopped before it wrote its first "
                                              "one .* run the rhpo_mjx.py command again without --resume"):
-            rh.restore_checkpoint(str(tmp_path), None)
+            common.restore_checkpoint(str(tmp_path), None, "rhpo_mjx.py")
         (tmp_path / "checkpoints" / "25.orbax-checkpoint-tmp-1").mkdir(parents=True, exist_ok=True)
 
 
@@ -238,7 +239,7 @@ def _final_state(run_dir):
     skills = rh.load_skills(args, OBS, ACT)
     fns = rh.build(args, rh.make_spec(args, env, skills))
     template = fns["init"](jax.random.PRNGKey(0)[None], rh.stack_skills([skills]))
-    state, host = rh.restore_checkpoint(run_dir, template)
+    state, host = common.restore_checkpoint(run_dir, template, "rhpo_mjx.py")
     return (jax.tree.map(lambda x: x[0], state._replace(env_state=None))._replace(env_state=state.env_state), host), skills
 
 

@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import glob
 import json
 import math
 import os
@@ -11,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import common
 import sacx_mjx as sx
 from same_seed import assert_same_seed
 
@@ -172,9 +174,10 @@ def _tiny(tmp_path, **kw):
 
 def _state(run_dir):
     """The checkpoint of one seed's run directory, without the leading seed axis (of size 1)."""
-    args = sx.args_from_config(sx.load_meta(run_dir)["args"])
+    with open(os.path.join(run_dir, "config.json")) as f:
+        args = sx.args_from_config(json.load(f))
     fns = sx.build(sx.graph_key(args))
-    state, meta = sx.load_checkpoint(run_dir, fns["init_state"](jax.random.PRNGKey(0)[None]))
+    state, meta = common.restore_checkpoint(run_dir, fns["init_state"](jax.random.PRNGKey(0)[None]), "sacx_mjx.py")
     return {**jax.tree.map(lambda x: x[0], {k: v for k, v in state.items() if k != "env"}), "env": state["env"]}, meta
 
 
@@ -237,11 +240,13 @@ def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full
     # three runs of one config, a resume among them: the iteration compiled once
     assert sx.build(sx.graph_key(dataclasses.replace(args, num_seeds=1)))["iteration"]._cache_size() == 1
     # a damaged checkpoint is refused with one line that says so
-    path = os.path.join(resumed, sx.CHECKPOINT)
+    path = max(glob.glob(os.path.join(resumed, "checkpoints", "4", "state", "**", "d", "*"), recursive=True),
+               key=os.path.getsize)
     with open(path, "r+b") as f:
         f.truncate(os.path.getsize(path) // 2)
-    with pytest.raises(SystemExit, match="is damaged"):
+    with pytest.raises(SystemExit, match="is damaged") as e:
         sx.main(["--resume", resumed])
+    assert "\n" not in str(e.value)
 
 
 def test_bad_input_is_one_line_before_a_run_dir_is_made(tmp_path):
@@ -265,6 +270,11 @@ def test_resume_of_a_run_without_a_checkpoint_says_what_happened(tmp_path):
         sx.main(["--resume", str(tmp_path)])
     with pytest.raises(SystemExit, match="pass a run directory that sacx_mjx.py wrote"):
         sx.main(["--resume", str(tmp_path / "elsewhere")])
+    (tmp_path / "checkpoint.msgpack").write_bytes(b"a run of the msgpack checkpoint format")
+    with pytest.raises(SystemExit, match="checkpoint.msgpack was written by the old checkpoint format of sacx_mjx.py, "
+                                         "which this version no longer reads; start the run again") as e:
+        sx.main(["--resume", str(tmp_path)])
+    assert "\n" not in str(e.value)
 
 
 def test_bad_seed_counts_refused_before_a_run_dir_is_made(tmp_path):

@@ -388,7 +388,7 @@ def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
 
 
 def _final_state(run_dir, learner):
-    return S.restore_checkpoint(run_dir, learner.init(jax.random.PRNGKey(0)))
+    return common.restore_checkpoint(run_dir, learner.init(jax.random.PRNGKey(0)), "selmo_mjx.py")
 
 
 @pytest.fixture(scope="module")
@@ -454,7 +454,7 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
                         key=os.path.getsize)
     with open(data_files[-1], "r+b") as f:
         f.truncate(os.path.getsize(data_files[-1]) // 2)
-    with pytest.raises(S.CheckpointError, match="is damaged"):
+    with pytest.raises(common.CheckpointError, match="is damaged"):
         _final_state(part, learner)
     with pytest.raises(SystemExit, match="damaged"):
         S.main(["--resume", part])
@@ -497,7 +497,7 @@ def test_resume_checks_the_bank_and_removes_what_a_kill_left(runs, tmp_path):
             f.write(b"partial")
     with open(os.path.join(bank, "notes.txt"), "w") as f:
         f.write("not the bank's: kept")
-    S.bank_truncate(bank, len(files) - 1)  # as a resume from a checkpoint before the last snapshot does
+    common.bank_truncate(bank, len(files) - 1)  # as a resume from a checkpoint before the last snapshot does
     assert sorted(os.listdir(bank)) == sorted(files[:-1] + ["manifest.json", "notes.txt"])
     assert len(S.load_bank(bank)) == len(files) - 1
 
@@ -558,11 +558,11 @@ def _stack(ps):
 def test_bank_round_trip_refusals_and_export(tmp_path):
     path = str(tmp_path / "bank")
     bounds = (np.full(5, -2.0, np.float32), np.full(5, 2.0, np.float32))
-    S.bank_create(path, "op3", bounds, {"seed": 1})
+    common.bank_create(path, "op3", bounds, {"seed": 1})
     snaps = [_policy_params(i) for i in range(7)]
-    S.bank_append(path, _stack(snaps[:1]), [0], [0.0])
-    S.bank_append(path, _stack(snaps[1:4]), [100, 200, 300], [1.0, 2.0, 3.0])
-    assert S.bank_append(path, _stack(snaps[4:]), [400, 500, 600], [4.0, 5.0, 6.0]) == 7
+    common.bank_append(path, _stack(snaps[:1]), [0], [0.0])
+    common.bank_append(path, _stack(snaps[1:4]), [100, 200, 300], [1.0, 2.0, 3.0])
+    assert common.bank_append(path, _stack(snaps[4:]), [400, 500, 600], [4.0, 5.0, 6.0]) == 7
     bank = S.load_bank(path, expected_env="op3")
     assert len(bank) == 7 and bank.env == "op3" and bank.config == {"seed": 1}
     np.testing.assert_array_equal(bank.episodes, [0, 100, 200, 300, 400, 500, 600])
@@ -573,12 +573,12 @@ def test_bank_round_trip_refusals_and_export(tmp_path):
     acts = jax.vmap(S.policy_mean, in_axes=(0, None, None))(bank.params, obs, bank.obs_bounds)
     np.testing.assert_allclose(acts[3], S.policy_mean(snaps[3], obs, bounds), rtol=1e-5, atol=1e-7)
 
-    with pytest.raises(S.BankError, match="holds 'op3' policies, not 'jaco'"):
+    with pytest.raises(common.BankError, match="holds 'op3' policies, not 'jaco'"):
         S.load_bank(path, expected_env="jaco")
-    with pytest.raises(S.BankError, match="no snapshot bank"):
+    with pytest.raises(common.BankError, match="no snapshot bank"):
         S.load_bank(str(tmp_path / "nowhere"))
-    with pytest.raises(S.BankError, match="already exists"):
-        S.bank_create(path, "op3", bounds, {})
+    with pytest.raises(common.BankError, match="already exists"):
+        common.bank_create(path, "op3", bounds, {})
 
     # Exports: a stride, an episode range, chosen indices.
     ex = S.export_bank(path, str(tmp_path / "every3"), stride=3)
@@ -588,19 +588,19 @@ def test_bank_round_trip_refusals_and_export(tmp_path):
     np.testing.assert_array_equal(S.export_bank(path, str(tmp_path / "mid"), episode_range=(150, 450)).episodes, [200, 300, 400])
     np.testing.assert_array_equal(S.export_bank(path, str(tmp_path / "pick"), indices=[6, 1]).episodes, [600, 100])
     assert S.load_bank(str(tmp_path / "pick")).meta["source_indices"] == [6, 1]
-    with pytest.raises(S.BankError, match="empty"):
+    with pytest.raises(common.BankError, match="empty"):
         S.export_bank(path, str(tmp_path / "none"), episode_range=(10_000, None))
 
     # Damage: a truncated chunk, then a truncated manifest.
     chunk = os.path.join(path, json.load(open(os.path.join(path, "manifest.json")))["chunks"][1]["file"])
     with open(chunk, "r+b") as f:
         f.truncate(os.path.getsize(chunk) - 10)
-    with pytest.raises(S.BankError, match="damaged"):
+    with pytest.raises(common.BankError, match="damaged"):
         S.load_bank(path)
     mpath = os.path.join(path, "manifest.json")
     with open(mpath, "r+b") as f:
         f.truncate(os.path.getsize(mpath) // 2)
-    with pytest.raises(S.BankError, match="damaged"):
+    with pytest.raises(common.BankError, match="damaged"):
         S.load_bank(path)
 
 
@@ -663,7 +663,7 @@ def test_jaco_smoke_run_with_interleaved_learner_steps(tmp_path):
     assert bank.obs_low.shape == (72,) and len(bank) >= 1
     acts = jax.vmap(S.policy_mean, in_axes=(0, None, None))(bank.params, jnp.zeros((2, 72)), bank.obs_bounds)
     assert acts.shape == (len(bank), 2, 9)
-    with pytest.raises(S.BankError, match="not 'op3'"):
+    with pytest.raises(common.BankError, match="not 'op3'"):
         S.load_bank(os.path.join(run, "bank"), expected_env="op3")
     scalars = common.read_scalars(run)
     assert "task/lift_red_return" in scalars
@@ -716,7 +716,7 @@ def _two_device_checks(tmp):
     assert len(bank) >= 1 and bank.params["params"]["mean"]["kernel"].shape[0] == len(bank)  # one copy each
     env, learner = S.get_learner(args)
     assert learner.num_devices == 2
-    ts, meta = S.restore_checkpoint(run, learner.init(jax.random.PRNGKey(0)))
+    ts, meta = common.restore_checkpoint(run, learner.init(jax.random.PRNGKey(0)), "selmo_mjx.py")
     assert meta["iteration"] == 2 and int(ts.model_steps) == 2 and int(ts.policy_steps) == 2
     # Per device: 2 actors x 2 iterations in D_M; 2 model steps of B/D = 4 items each into D_pi.
     np.testing.assert_array_equal(ts.model_replay.size, [4, 4])
