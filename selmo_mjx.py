@@ -3,42 +3,20 @@
     python selmo_mjx.py --env op3                      # the paper-size run (1e5 episodes)
     python selmo_mjx.py --env op3 --num-envs 64 --total-episodes 2000 --model-replay-size 4096 \
         --policy-replay-size 4096                      # a small run
-    python selmo_mjx.py --resume runs/op3__selmo__1__1700000000   # continue a run exactly
+    python selmo_mjx.py --resume runs/op3__selmo__1__1700000000     # continue a run exactly
+    python selmo_mjx.py --evaluate runs/op3__selmo__1__1700000000   # its emergence timeline
 
-Data flow, all on the accelerator, one jitted function per iteration:
+Data flow, all on the accelerator, one jitted function per iteration (`make_learner`):
 
     N actors (current policy, sampled actions) --T-step trajectories--> model replay D_M
     K model steps:  sample B eligible from D_M -> label r = tanh(eta_r * mean err^2) with the CURRENT
                     world model -> one Adam step on the world model -> push labelled batch into D_pi
     K policy steps: sample B eligible from D_pi -> Retrace critic + MPO policy/duals -> targets
 
-Choices the paper leaves open (also in `Args` docstrings):
-  - Normalisation: fixed per-dimension bounds from `env.observation_bounds`, mapped to [-1, 1] and
-    clipped; actions are clipped to the env's [-1, 1]. World model, policy and critic all see
-    normalised observations. The bounds go into the snapshot bank's metadata.
-  - World model predicts the normalised next state through a residual (delta) parameterisation,
-    s_hat' = s + f(s, a) (`--no-predict-delta` for the literal s_hat' = f(s, a)); the error is
-    always measured on the normalised next state, so reward and loss mean the same in both cases.
-  - Critic targets: Retrace (Munos et al. 2016) over the T-step trajectory, c_t = lambda * min(1,
-    pi_target(a_t|s_t) / mu(a_t|s_t)), lambda = 0.95 (acme's retrace_lambda), target networks for
-    Q and for V(s') = E_{a ~ pi_target} Q_target(s', a) (20 samples). The trace is cut where an
-    episode ended inside the trajectory; terminations (OP3 falls) do not bootstrap, time-limit
-    truncations bootstrap from V of the true last observation (`obs_before_reset`).
-  - MPO: acme's decoupled Gaussian MPO (E-step temperature dual, per-dimension mean/stddev KL
-    constraints, MO-MPO action penalisation), non-distributional critic, target period 100.
-  - Ratio: every trajectory inserted into D_M is drawn ~`samples_per_insert` = 32 times: per
-    iteration (one T-step collect of N actors = N trajectories) the learner takes
-    K = N * 32 / B model steps and `policy_steps_ratio` * K policy steps. An update only runs when
-    its replay holds >= B eligible items (otherwise that step is skipped: the learner waits).
-  - Several devices (`--num-devices`, default all visible): data parallel over a one-axis
-    `jax.sharding.Mesh` ("data") with `jax.shard_map`. Each of the D devices runs N/D actors and
-    holds 1/D of each replay (its own counters, FIFO pointer, random replacement); per step it
-    samples its own B/D eligible items, so the GLOBAL batch is B = D * B/D, and the gradients are
-    averaged over devices (`pmean`), which is one step on the concatenated batch because every
-    loss is a mean over it. K = N * 32 / B is unchanged, so each trajectory is still drawn ~32
-    times. An update runs only when every shard holds >= B/D eligible items. Parameters,
-    optimiser states, duals and the RNG key are replicated (checkpoints and snapshots store one
-    copy). D = 1 runs the single-device code unchanged.
+Top to bottom: Args; networks; losses (the world model and its curiosity reward, MPO, Retrace);
+the two replays and their sample caps; the jitted iteration; the data-parallel layer around it
+(skip it for one device); the training loop. The snapshot bank, checkpoints, evaluation, plots and
+videos are common.py's. Choices the paper leaves open: README.md, "Choices and deviations".
 """
 
 from __future__ import annotations
@@ -54,7 +32,7 @@ import functools
 import json
 import math
 import time
-from typing import Any, NamedTuple, Optional, Sequence
+from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import flax.linen as nn
 import jax
@@ -67,7 +45,7 @@ from common import export_bank, load_bank  # noqa: F401  (the bank's readers, as
 
 
 # =============================================================================================
-# Config
+# Config (paper values unless noted; README "Choices and deviations" says why where they differ)
 # =============================================================================================
 @dataclasses.dataclass
 class Args:
@@ -90,9 +68,7 @@ class Args:
     run_root: str = "runs"
     """Folder that holds run directories `{env}__{exp_name}__{seed}__{time}`."""
     resume: Optional[str] = None
-    """Run directory to continue exactly from its latest checkpoint. The run's saved config is
-    used; only run-length flags given here (total_episodes, max_iterations, stop_after_s,
-    checkpoint_every, checkpoint_every_s, track) override it."""
+    """Run directory to continue exactly; its config is used, overridden only by RUN_LENGTH_FLAGS and EVAL_FLAGS."""
 
     # -- run length --
     total_episodes: int = 100_000
@@ -100,30 +76,17 @@ class Args:
     max_iterations: int = 0
     """Also stop when this many iterations (counted over resumes) are done; 0 = no limit."""
     stop_after_s: float = 0.0
-    """Also stop (with a checkpoint) once this invocation has run this many seconds, e.g. to fit
-    a time-limited job and continue with --resume; 0 = no limit."""
+    """Also stop (with a checkpoint) after this many seconds of this invocation, to go on with --resume; 0 = no limit."""
 
     # -- actors --
     num_envs: int = 1024
-    """Parallel actors N (the paper had one). With 1024 each iteration (N new trajectories)
-    changes only ~2% of D_M (5e4) and the K = 512 learner steps per iteration keep the policy at
-    most one iteration (50 steps) behind its actors. 4096 is ~1.23x faster per env step on an H200
-    (BENCHMARKS.md) but replaces 8% of D_M per iteration, with 2048 learner steps between collects."""
+    """Parallel actors N (the paper had one; README, "actors")."""
     traj_len: int = 50
     """Transitions per trajectory T (paper: 50)."""
     stagger_episodes: bool = True
-    """Start each actor's first episode at a random multiple of traj_len steps into the time limit
-    (its first episode is shorter), as legged_gym staggers its time limits. Without it, actors
-    that never terminate (JACO) all end their episodes in the same iteration, so the bank gets one
-    snapshot per num_envs episodes instead of about one per 100. Multiples of traj_len keep every
-    time limit at a trajectory's end, as with the paper's one actor, so the other steps of an
-    iteration end no JACO episode and skip the auto-reset."""
+    """Start each actor's first episode a random multiple of traj_len steps into its time limit (README, "first episodes")."""
     num_devices: int = 0
-    """Devices to run data parallel on (0: all visible; 1: the single-device path). With D > 1
-    each device runs num_envs/D actors, holds 1/D of each replay and samples batch_size/D items
-    from it per step: batch_size stays the GLOBAL batch (D * batch_size/D), gradients are averaged
-    over devices, and the learner steps per iteration K do not change. num_envs, batch_size and
-    both replay sizes must be divisible by D. A resumed run uses the device count it started with."""
+    """Devices to run data parallel on (0: all visible; 1: one device); see `data_parallel`."""
 
     # -- replays --
     model_replay_size: int = 50_000
@@ -137,17 +100,13 @@ class Args:
     batch_size: int = 64
     """Trajectories per model and per policy batch B (paper: 64)."""
     samples_per_insert: float = 32.0
-    """Learner/collection ratio: model steps per iteration K = num_envs * this / batch_size, so
-    each inserted trajectory is drawn ~this many times (the cap n_max)."""
+    """Each inserted trajectory is drawn about this many times; sets the learner steps (`learner_steps`)."""
     policy_steps_ratio: float = 1.0
-    """Policy steps per model step (policy steps per iteration = this * K)."""
+    """Policy steps per model step."""
     interleave_learner_steps: bool = False
-    """Run the iteration's model and policy steps as pairs (model step, then policy step) in ONE
-    scan, as the paper's concurrent learners would, instead of K model steps followed by K policy
-    steps: half the loop trips. Policy steps then also sample D_pi items labelled earlier in the
-    same iteration. Unequal counts run the surplus after the pairs."""
+    """Run model and policy steps as pairs in one scan, as concurrent learners would (`learn`)."""
 
-    # -- world model --
+    # -- world model and curiosity reward --
     model_lr: float = 3e-4
     """Adam learning rate of f_dyn (paper: 3e-4)."""
     predict_delta: bool = True
@@ -159,7 +118,7 @@ class Args:
     reward_exclude: tuple[str, ...] = ()
     """Observation groups (names in env.obs_slices) left out of the reward's err^2; the model still predicts them."""
 
-    # -- MPO (acme defaults unless the paper says otherwise) --
+    # -- MPO and Retrace (acme defaults unless the paper says otherwise) --
     policy_lr: float = 3e-4
     """Adam learning rate of the policy (paper: 3e-4)."""
     critic_lr: float = 3e-4
@@ -201,36 +160,27 @@ class Args:
 
     # -- saving --
     snapshot_every_episodes: int = 100
-    """Append the policy to the snapshot bank every this many completed episodes (at most one
-    snapshot per iteration; plus one of the initial policy)."""
+    """Append the policy to the snapshot bank every this many episodes (at most once per iteration; plus the initial one)."""
     checkpoint_every: int = 50
-    """Iterations between full-state checkpoints (0: only at the end). A paper-size checkpoint
-    holds both replays (~2.5 GB for OP3); the two newest are kept."""
+    """Iterations between full-state checkpoints (0: only at the end); the two newest are kept."""
     checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
-    """Also checkpoint after the first iteration that ends this many seconds after the last
-    checkpoint (or the start), so that a crash loses minutes on a slow machine too (50 iterations
-    are ~70 s on a GPU, ~12 h on 2 CPU cores); 0: by iterations only."""
+    """Also checkpoint once this many seconds have passed since the last one (0: by iterations only)."""
 
     # -- emergence timelines and videos (paper Figs 3, 4) --
     evaluate: Optional[str] = None
-    """Evaluate the snapshot bank of this existing run directory (timeline.csv/png, videos with
-    --capture-video) instead of training; all training flags are ignored."""
+    """Evaluate the bank of this run directory (timeline.csv/png, videos) instead of training."""
     evaluate_at_end: bool = True
     """Evaluate the whole bank when training ends (as --evaluate does)."""
     eval_rollouts: int = 20
     """Rollouts (policy mean, fresh random starts) per snapshot (paper: 20)."""
     eval_snapshot_chunk: int = 0
-    """Snapshots evaluated per batched job; 0 = the whole bank in one job (1000 x 20 rollouts
-    fit one GPU); set e.g. 8 on a CPU or to bound memory."""
+    """Snapshots evaluated per batched job; 0 = the whole bank in one job (set e.g. 8 on a CPU)."""
     eval_every_snapshots: int = 10
-    """During training, evaluate every this-many-th new snapshot and log its task returns under
-    `timeline/` in TensorBoard, so the timeline grows as the run goes; 0 = off."""
+    """During training, evaluate every this-many-th snapshot into TensorBoard's `timeline/`; 0 = off."""
     capture_video: bool = False
-    """Write mp4 videos of chosen snapshots (one per snapshot and a side-by-side montage) into
-    `videos/` of the run directory, after evaluation (needs MUJOCO_GL=egl or osmesa headless)."""
+    """Write mp4s of chosen snapshots and a montage into the run's `videos/` (headless: MUJOCO_GL=egl or osmesa)."""
     video_at_episodes: tuple[int, ...] = ()
-    """Snapshots for videos by episode count (nearest snapshot); with --video-best-on empty too,
-    the first, middle and last snapshot."""
+    """Snapshots to film by episode count (nearest); with --video-best-on empty too: first, middle, last."""
     video_best_on: tuple[str, ...] = ()
     """Also film the snapshot with the best mean return on each of these tasks."""
 
@@ -242,60 +192,8 @@ EVAL_FLAGS = ("evaluate", "evaluate_at_end", "eval_rollouts", "eval_snapshot_chu
               "capture_video", "video_at_episodes", "video_best_on")
 
 
-def validate_args(args: Args) -> None:
-    """Raise a one-line ValueError for settings that cannot run."""
-    positive = ["num_envs", "traj_len", "model_replay_size", "policy_replay_size", "n_max", "m_max",
-                "batch_size", "total_episodes", "num_action_samples", "target_update_period",
-                "snapshot_every_episodes"]
-    for name in positive:
-        if getattr(args, name) <= 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if args.eval_rollouts <= 0:
-        raise ValueError(f"--eval-rollouts must be positive, got {args.eval_rollouts}")
-    for name in ["max_iterations", "checkpoint_every", "checkpoint_every_s", "stop_after_s", "eval_snapshot_chunk",
-                 "eval_every_snapshots"]:
-        if getattr(args, name) < 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    for name in ["samples_per_insert", "model_lr", "policy_lr", "critic_lr", "dual_lr", "eta_r",
-                 "epsilon", "epsilon_mean", "epsilon_stddev", "policy_init_scale"]:
-        if not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if args.policy_steps_ratio < 0:
-        raise ValueError(f"--policy-steps-ratio must be >= 0, got {args.policy_steps_ratio}")
-    if not 0.0 <= args.discount <= 1.0 or not 0.0 <= args.retrace_lambda <= 1.0:
-        raise ValueError("--discount and --retrace-lambda must lie in [0, 1]")
-    if args.batch_size > min(args.model_replay_size, args.policy_replay_size):
-        raise ValueError(f"--batch-size {args.batch_size} exceeds a replay size "
-                         f"({args.model_replay_size}, {args.policy_replay_size})")
-    if args.num_envs > args.model_replay_size:
-        raise ValueError(f"--num-envs {args.num_envs} exceeds --model-replay-size "
-                         f"{args.model_replay_size}: one collect must fit into D_M")
-    if args.episode_length is not None and args.episode_length <= 0:
-        raise ValueError(f"--episode-length must be positive, got {args.episode_length}")
-    if args.num_devices < 0:
-        raise ValueError(f"--num-devices must be >= 0 (0: all visible), got {args.num_devices}")
-    d = resolve_num_devices(args)
-    for name in ["num_envs", "batch_size", "model_replay_size", "policy_replay_size"]:
-        if getattr(args, name) % d:
-            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)} is not divisible by "
-                             f"--num-devices {d}: every device holds an equal share")
-    if d > jax.device_count():
-        raise ValueError(f"--num-devices {d} but only {jax.device_count()} device(s) visible")
-
-
-def resolve_num_devices(args: Args) -> int:
-    """D: --num-devices, or all visible devices for 0."""
-    return args.num_devices or jax.device_count()
-
-
-def learner_steps(args: Args) -> tuple[int, int]:
-    """(model steps, policy steps) per iteration from the learner/collection ratio."""
-    k = max(1, round(args.num_envs * args.samples_per_insert / args.batch_size))
-    return k, int(round(k * args.policy_steps_ratio))
-
-
 # =============================================================================================
-# Networks (importable without side effects: other scripts run bank snapshots through these)
+# Networks (a bank snapshot is a `Policy`'s params: `policy_apply` and `policy_mean` run them)
 # =============================================================================================
 def normalize_obs(obs: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
     """Fixed-bounds map of observations into [-1, 1], clipped (excursions saturate)."""
@@ -379,18 +277,8 @@ def policy_mean(params, obs, obs_bounds):
     return jnp.clip(policy_apply(params, obs, obs_bounds)[0], -1.0, 1.0)
 
 
-def gaussian_log_prob(x, mean, std):
-    """Log density of a diagonal Gaussian: the per-dimension terms summed over the last axis."""
-    return jnp.sum(-0.5 * jnp.square((x - mean) / std) - jnp.log(std) - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
-
-
-def gaussian_kl(mean_p, std_p, mean_q, std_q):
-    """Per-dimension KL(N(mean_p, std_p) || N(mean_q, std_q))."""
-    return jnp.log(std_q / std_p) + (jnp.square(std_p) + jnp.square(mean_p - mean_q)) / (2.0 * jnp.square(std_q)) - 0.5
-
-
 # =============================================================================================
-# Losses
+# Losses: the world model and the curiosity reward
 # =============================================================================================
 def world_model_errors(model_params, model: WorldModel, obs_n, action, next_obs_n, predict_delta: bool):
     """Squared prediction error per dimension, all in normalised space: [..., state_dim]."""
@@ -405,6 +293,20 @@ def curiosity_reward(sq_err, eta_r: float, mean_over_dims: bool = True, dim_weig
     w = jnp.ones(sq_err.shape[-1]) if dim_weights is None else dim_weights
     err = jnp.sum(sq_err * w, axis=-1)
     return jnp.tanh(eta_r * (err / jnp.maximum(jnp.sum(w), 1.0) if mean_over_dims else err))
+
+
+def reward_dim_weights(args: Args, env) -> np.ndarray:
+    """[state_dim] 0/1: the dimensions whose error the curiosity reward counts (--reward-exclude)."""
+    unknown = sorted(set(args.reward_exclude) - set(env.obs_slices))
+    if unknown:
+        raise ValueError(f"--reward-exclude {' '.join(unknown)}: not an observation group of {args.env}; "
+                         f"groups: {' '.join(env.obs_slices)}")
+    w = np.ones(env.observation_size, np.float32)
+    for name in args.reward_exclude:
+        w[env.obs_slices[name]] = 0.0
+    if not w.any():
+        raise ValueError("--reward-exclude leaves no observation dimension for the curiosity reward")
+    return w
 
 
 def group_matrix(obs_slices: dict, state_dim: int) -> np.ndarray:
@@ -428,56 +330,17 @@ def curiosity_group_stats(sq_err, groups, eta_r: float, mean_over_dims: bool, di
     return err, r_without
 
 
-def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount):
-    """Retrace Q targets of one trajectory (all inputs [T]), computed backwards.
-
-    G_{T-1} = r + g (1 - term) V(s'_{T-1})
-    G_t     = r_t + g (1 - term_t) [V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1}))]
-
-    `v_next[t]` = E_pi Q_target(s'_t, .) at the TRUE next observation; `q_taken[t]` = Q_target(s_t,
-    a_t); `c[t]` = lambda min(1, pi/mu) at step t; `episode_end[t]` = the episode ended at step t
-    (termination or truncation): s_{t+1} then belongs to a new episode, so the trace is cut there.
-    Terminal steps never bootstrap; truncated ones bootstrap from V(s'_t).
-
-    The recursion is affine, G_t = a_t + b_t G_{t+1} (G_T = 0), so it runs as a parallel scan over
-    the composed maps in log2(T) rounds: a sequential lax.scan cost T rounds of tiny kernels, most
-    of the critic step's launches on a GPU (profile in BENCHMARKS.md).
-    """
-    shift = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])  # noqa: E731  (x_{t+1}, 0 at T)
-    keep = discount * (1.0 - terminal)
-    b = keep * (1.0 - episode_end) * shift(c)
-    a = reward + keep * v_next - b * shift(q_taken)
-
-    def compose(later, earlier):  # (f_t o f_{t+1} o ...)(x) = a + b x
-        return earlier[0] + earlier[1] * later[0], earlier[1] * later[1]
-
-    return jax.lax.associative_scan(compose, (a, b), reverse=True)[0]
+# =============================================================================================
+# Losses: MPO
+# =============================================================================================
+def gaussian_log_prob(x, mean, std):
+    """Log density of a diagonal Gaussian: the per-dimension terms summed over the last axis."""
+    return jnp.sum(-0.5 * jnp.square((x - mean) / std) - jnp.log(std) - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
 
 
-def value_rows(obs, next_obs, truncation, one_truncation_per_trajectory: bool):
-    """The states ([B, R, O]) at which the target policy and critic are evaluated, and for each
-    step t the row that holds s'_t ([B, T] int), so V(s'_t) = V[rows[t]].
-
-    Rows 0..T-1 are s_0..s_{T-1} (the E-step's states). Since s'_t = s_{t+1} inside an episode,
-    only two more rows are needed when at most one time limit falls in a trajectory (episodes of
-    at least T steps): s'_{T-1}, and the true last observation s'_tau of a truncation at tau.
-    After a termination s'_t != s_{t+1}, but Retrace never bootstraps there, so the row used does
-    not matter. That is R = T + 2 rows instead of 2T (the critic's sampled-action pass, ~85% of
-    an update's FLOPs, halves). Otherwise every s'_t gets its own row (R = 2T).
-    """
-    B, T = truncation.shape
-    if not one_truncation_per_trajectory:
-        return jnp.concatenate([obs, next_obs], axis=1), jnp.broadcast_to(T + jnp.arange(T), (B, T))
-    tau = jnp.argmax(truncation, axis=1)  # the truncated step (0 if none: then its row is unused)
-    extra = jnp.stack([next_obs[:, T - 1], next_obs[jnp.arange(B), tau]], axis=1)
-    shifted = jnp.minimum(jnp.arange(T) + 1, T)  # s'_t = s_{t+1}; s'_{T-1} in row T
-    rows = jnp.where(truncation > 0, T + 1, shifted[None, :])
-    return jnp.concatenate([obs, extra], axis=1), rows
-
-
-def trace_coefficients(log_rho, retrace_lambda: float):
-    """Retrace's truncated importance weights c = lambda * min(1, pi(a|s) / mu(a|s))."""
-    return retrace_lambda * jnp.minimum(1.0, jnp.exp(log_rho))
+def gaussian_kl(mean_p, std_p, mean_q, std_q):
+    """Per-dimension KL(N(mean_p, std_p) || N(mean_q, std_q))."""
+    return jnp.log(std_q / std_p) + (jnp.square(std_p) + jnp.square(mean_p - mean_q)) / (2.0 * jnp.square(std_q)) - 0.5
 
 
 class Duals(NamedTuple):
@@ -528,11 +391,12 @@ def kl_penalty_and_dual_loss(kl, alpha, epsilon: float):
 
 
 def mpo_loss(duals: Duals, online_mean, online_std, target_mean, target_std, actions, q_values, args: Args):
-    """Decoupled Gaussian MPO (Abdolmaleki et al. 2018, acme's layout).
+    """Decoupled Gaussian MPO (Abdolmaleki et al. 2018, acme's layout), non-distributional critic.
 
     online_*/target_*: [S, D]; actions sampled from the target policy [N, S, D]; q_values [N, S].
     The online policy is split into N(online_mean, target_std) (trained by the mean-KL) and
-    N(target_mean, online_std) (trained by the stddev-KL), each fitted to the E-step weights.
+    N(target_mean, online_std) (trained by the stddev-KL), each fitted to the E-step weights,
+    with per-dimension mean/stddev KL constraints and MO-MPO's action penalisation (acme's defaults).
     """
     temperature = dual_value(duals.log_temperature)
     alpha_mean, alpha_std = dual_value(duals.log_alpha_mean), dual_value(duals.log_alpha_stddev)
@@ -577,8 +441,69 @@ def clip_duals(duals: Duals) -> Duals:
 
 
 # =============================================================================================
+# Losses: Retrace
+# =============================================================================================
+def trace_coefficients(log_rho, retrace_lambda: float):
+    """Retrace's truncated importance weights c = lambda * min(1, pi(a|s) / mu(a|s))."""
+    return retrace_lambda * jnp.minimum(1.0, jnp.exp(log_rho))
+
+
+def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount):
+    """Retrace Q targets of one trajectory (all inputs [T]), computed backwards (Munos et al. 2016).
+
+    The policy step uses them with target networks for Q and for V(s') = E_{a ~ pi_target}
+    Q_target(s', a) (num_action_samples samples), c_t = lambda min(1, pi_target / mu), lambda 0.95.
+
+    G_{T-1} = r + g (1 - term) V(s'_{T-1})
+    G_t     = r_t + g (1 - term_t) [V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1}))]
+
+    `v_next[t]` = E_pi Q_target(s'_t, .) at the TRUE next observation; `q_taken[t]` = Q_target(s_t,
+    a_t); `c[t]` = lambda min(1, pi/mu) at step t; `episode_end[t]` = the episode ended at step t
+    (termination or truncation): s_{t+1} then belongs to a new episode, so the trace is cut there.
+    Terminal steps never bootstrap; truncated ones bootstrap from V(s'_t).
+
+    The recursion is affine, G_t = a_t + b_t G_{t+1} (G_T = 0), so it runs as a parallel scan over
+    the composed maps in log2(T) rounds: a sequential lax.scan cost T rounds of tiny kernels, most
+    of the critic step's launches on a GPU (profile in BENCHMARKS.md).
+    """
+    shift = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])  # noqa: E731  (x_{t+1}, 0 at T)
+    keep = discount * (1.0 - terminal)
+    b = keep * (1.0 - episode_end) * shift(c)
+    a = reward + keep * v_next - b * shift(q_taken)
+
+    def compose(later, earlier):  # (f_t o f_{t+1} o ...)(x) = a + b x
+        return earlier[0] + earlier[1] * later[0], earlier[1] * later[1]
+
+    return jax.lax.associative_scan(compose, (a, b), reverse=True)[0]
+
+
+def value_rows(obs, next_obs, truncation, one_truncation_per_trajectory: bool):
+    """The states ([B, R, O]) at which the target policy and critic are evaluated, and for each
+    step t the row that holds s'_t ([B, T] int), so V(s'_t) = V[rows[t]].
+
+    Rows 0..T-1 are s_0..s_{T-1} (the E-step's states). Since s'_t = s_{t+1} inside an episode,
+    only two more rows are needed when at most one time limit falls in a trajectory (episodes of
+    at least T steps): s'_{T-1}, and the true last observation s'_tau of a truncation at tau.
+    After a termination s'_t != s_{t+1}, but Retrace never bootstraps there, so the row used does
+    not matter. That is R = T + 2 rows instead of 2T (the critic's sampled-action pass, ~85% of
+    an update's FLOPs, halves). Otherwise every s'_t gets its own row (R = 2T).
+    """
+    B, T = truncation.shape
+    if not one_truncation_per_trajectory:
+        return jnp.concatenate([obs, next_obs], axis=1), jnp.broadcast_to(T + jnp.arange(T), (B, T))
+    tau = jnp.argmax(truncation, axis=1)  # the truncated step (0 if none: then its row is unused)
+    extra = jnp.stack([next_obs[:, T - 1], next_obs[jnp.arange(B), tau]], axis=1)
+    shifted = jnp.minimum(jnp.arange(T) + 1, T)  # s'_t = s_{t+1}; s'_{T-1} in row T
+    rows = jnp.where(truncation > 0, T + 1, shifted[None, :])
+    return jnp.concatenate([obs, extra], axis=1), rows
+
+
+# =============================================================================================
 # Replay: fixed-size device arrays of whole trajectories, with per-item sample counters
 # =============================================================================================
+# D_M (model replay) takes every collected trajectory, random replacement when full; D_pi (policy
+# replay) takes each model batch with its curiosity labels, FIFO. A trajectory is drawn at most
+# n_max (D_M) or m_max (D_pi) times: `replay_sample` draws only among items under the cap.
 class Replay(NamedTuple):
     data: dict  # name -> [capacity, T, ...]
     count: jax.Array  # [capacity] int32, times each item was sampled
@@ -683,27 +608,29 @@ class Learner(NamedTuple):
     distribute: Any  # (per-device fn(ts, *replicated), out_specs) -> jitted global fn (D > 1)
 
 
-# =============================================================================================
-# Data parallelism: one mesh axis "data" over D devices (jax.shard_map; JAX's own collectives)
-# =============================================================================================
-AXIS = "data"
-# Split along their leading axis (actors, replay slots); every other TrainState field (params,
-# optimisers, duals, step counters, RNG key) is replicated.
-SHARDED_FIELDS = ("env_state", "ep_return", "ep_length", "model_replay", "policy_replay")
+class Devices(NamedTuple):
+    """What one device's iteration asks of the others. On one device each is the identity; the
+    data-parallel layer below (`mesh_devices`) gives the collectives of D devices."""
+
+    count: int = 1
+    index: Callable = lambda: 0  # this device's position
+    own_key: Callable = lambda key: key  # the key of this device's own draws (actions, replay samples)
+    mean: Callable = lambda tree: tree  # average over devices (gradients, stats)
+    sum: Callable = lambda tree: tree  # total over devices (episode counts, replay sizes)
+    max: Callable = lambda x: x
+    all: Callable = lambda ok: ok  # every device agrees (so that all take the same branch)
 
 
-def state_specs(ts: TrainState) -> TrainState:
-    """The PartitionSpec of every TrainState leaf."""
-    P = jax.sharding.PartitionSpec
-    return TrainState(*[jax.tree.map(lambda _: P(AXIS) if name in SHARDED_FIELDS else P(), v)
-                        for name, v in zip(TrainState._fields, ts)])
+ONE_DEVICE = Devices()
 
 
-def _map_replay_counters(ts: TrainState, f) -> TrainState:
-    """Apply f to both replays' size and ptr: globally they are [D] (one per shard), inside
-    shard_map each device sees its [1] slice, and the replay code wants a scalar."""
-    g = lambda r: r._replace(size=f(r.size), ptr=f(r.ptr))
-    return ts._replace(model_replay=g(ts.model_replay), policy_replay=g(ts.policy_replay))
+def learner_steps(args: Args) -> tuple[int, int]:
+    """(model steps, policy steps) per iteration: K = N * samples_per_insert / B, so each of the N
+    trajectories an iteration inserts is drawn ~samples_per_insert = 32 times, the cap n_max (the
+    paper's ratio with one actor). An update only runs while its replay holds >= B eligible items
+    (otherwise that step is skipped: the learner waits)."""
+    k = max(1, round(args.num_envs * args.samples_per_insert / args.batch_size))
+    return k, int(round(k * args.policy_steps_ratio))
 
 
 def _masked_mean(stats: dict, ok):
@@ -717,25 +644,13 @@ def make_learner(args: Args, env) -> Learner:
     obs_size, act_size = env.observation_size, env.action_size
     low, high = (jnp.asarray(b, jnp.float32) for b in env.observation_bounds)
     tasks = tuple(env.task_names)
-    N, T, B = args.num_envs, args.traj_len, args.batch_size
+    N, T = args.num_envs, args.traj_len
     k_model, k_policy = learner_steps(args)
     D = resolve_num_devices(args)
     if D > jax.device_count():
         raise ValueError(f"--num-devices {D} but only {jax.device_count()} device(s) visible")
-    b = B // D  # this device's share of the global batch B
-
-    # Cross-device helpers; with D = 1 they are the identity, so the single-device code is unchanged.
-    def local_key(key):  # each device draws its own actions and samples from its own shard
-        return key if D == 1 else jax.random.fold_in(key, jax.lax.axis_index(AXIS))
-
-    def mean_over_devices(tree):
-        return tree if D == 1 else jax.lax.pmean(tree, AXIS)
-
-    def total(tree):
-        return tree if D == 1 else jax.lax.psum(tree, AXIS)
-
-    def every_device(ok):  # all devices take the same branch of an update (its collectives too)
-        return ok if D == 1 else jax.lax.pmin(ok.astype(jnp.int32), AXIS) > 0
+    dev = ONE_DEVICE if D == 1 else mesh_devices(D)
+    B = args.batch_size // D  # this device's share of the batch (all of it on one device)
 
     policy = Policy(act_size, init_scale=args.policy_init_scale, min_scale=args.policy_min_scale)
     critic = Critic()
@@ -745,7 +660,7 @@ def make_learner(args: Args, env) -> Learner:
     policy_tx = optax.chain(clip, optax.adam(args.policy_lr))
     critic_tx = optax.chain(clip, optax.adam(args.critic_lr))
     dual_tx = optax.chain(clip, optax.adam(args.dual_lr))
-    norm = lambda o: normalize_obs(o, low, high)
+    norm = lambda o: normalize_obs(o, low, high)  # noqa: E731
     reward_weights = jnp.asarray(reward_dim_weights(args, env))
     groups = jnp.asarray(group_matrix(env.obs_slices, obs_size))
 
@@ -761,7 +676,7 @@ def make_learner(args: Args, env) -> Learner:
         policy_params = policy.init(k_p, o)
         critic_params = critic.init(k_c, o, a)
         duals = init_duals(args, act_size)
-        f32 = lambda *s: jnp.zeros((T,) + s, jnp.float32)
+        f32 = lambda *s: jnp.zeros((T,) + s, jnp.float32)  # noqa: E731
         traj = dict(obs=f32(obs_size), action=f32(act_size), logp=f32(), next_obs=f32(obs_size),
                     terminal=f32(), truncation=f32())
         z = jnp.zeros((), jnp.int32)
@@ -774,10 +689,9 @@ def make_learner(args: Args, env) -> Learner:
             replay_init(args.policy_replay_size, {**traj, "reward": f32()}),
             z, z, key)
 
-    # -- acting ---------------------------------------------------------------------------------
+    # -- acting: N actors, T steps of the current policy with sampled actions --------------------
     def collect(ts: TrainState):
         key, k_steps = jax.random.split(ts.key)
-        k_steps = local_key(k_steps)
 
         def step(carry, k):
             env_state, ep_ret, ep_len, fin = carry
@@ -802,42 +716,41 @@ def make_learner(args: Args, env) -> Learner:
         fin0 = dict(episodes=jnp.zeros(()), returns=jnp.zeros((len(tasks),)), lengths=jnp.zeros(()),
                     step_rewards=jnp.zeros((len(tasks),)))
         (env_state, ep_ret, ep_len, fin), traj = jax.lax.scan(
-            step, (ts.env_state, ts.ep_return, ts.ep_length, fin0), jax.random.split(k_steps, T))
+            step, (ts.env_state, ts.ep_return, ts.ep_length, fin0), jax.random.split(dev.own_key(k_steps), T))
         traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)  # [T, N, ...] -> [N, T, ...]
         ts = ts._replace(env_state=env_state, ep_return=ep_ret, ep_length=ep_len, key=key)
         return ts, traj, fin
 
-    # -- world model ----------------------------------------------------------------------------
+    # -- world model: one Adam step, and the curiosity labels of its batch -----------------------
     def model_loss(params, batch):
         sq = world_model_errors(params, world_model, norm(batch["obs"]), batch["action"],
                                 norm(batch["next_obs"]), args.predict_delta)
         return jnp.mean(sq), sq
 
     def model_update(ts: TrainState, batch):
-        """One Adam step of f_dyn on `batch` (this device's B/D share: gradients are averaged over
-        devices); returns the batch's curiosity labels from the model BEFORE the step (paper)."""
+        """One Adam step of f_dyn on `batch`; returns the batch's curiosity labels from the model
+        BEFORE the step (paper)."""
         (loss, sq), grads = jax.value_and_grad(model_loss, has_aux=True)(ts.model_params, batch)
         reward = curiosity_reward(sq, args.eta_r, args.reward_mean_over_dims, reward_weights)
-        updates, model_opt = model_tx.update(mean_over_devices(grads), ts.model_opt, ts.model_params)
+        updates, model_opt = model_tx.update(dev.mean(grads), ts.model_opt, ts.model_params)
         ts = ts._replace(model_params=optax.apply_updates(ts.model_params, updates), model_opt=model_opt,
                          model_steps=ts.model_steps + 1)
-        reward_max = jnp.max(reward) if D == 1 else jax.lax.pmax(jnp.max(reward), AXIS)
         # Which observation groups the reward comes from: each group's share of the squared error,
         # and the reward without it (a group the model cannot predict dominates the reward).
-        group_err, r_without = mean_over_devices(
+        group_err, r_without = dev.mean(
             curiosity_group_stats(sq, groups, args.eta_r, args.reward_mean_over_dims, reward_weights))
         share = group_err / jnp.maximum(jnp.sum(group_err), 1e-12)
-        stats = {"losses/model_loss": mean_over_devices(loss),
-                 "curiosity/reward_mean": mean_over_devices(jnp.mean(reward)), "curiosity/reward_max": reward_max}
+        stats = {"losses/model_loss": dev.mean(loss),
+                 "curiosity/reward_mean": dev.mean(jnp.mean(reward)), "curiosity/reward_max": dev.max(jnp.max(reward))}
         for j, name in enumerate(env.obs_slices):
             stats[f"curiosity_share/{name}"] = share[j]
             stats[f"curiosity_without/{name}"] = r_without[j]
         return ts, reward, stats
 
     def model_sample(ts: TrainState, key):
-        """This device's B/D D_M indices of the model step with `key`; ok if EVERY device has enough."""
-        idx, ok = replay_sample(ts.model_replay, local_key(key), b, args.n_max)
-        return idx, every_device(ok)
+        """B indices of D_M items drawn fewer than n_max times, and whether (every device) has B."""
+        idx, ok = replay_sample(ts.model_replay, dev.own_key(key), B, args.n_max)
+        return idx, dev.all(ok)
 
     def model_step(ts: TrainState, key):
         idx, ok = model_sample(ts, key)
@@ -845,7 +758,7 @@ def make_learner(args: Args, env) -> Learner:
         def update(ts):
             model_replay, batch = replay_take(ts.model_replay, idx)
             ts, reward, stats = model_update(ts, batch)
-            # Labelled once, never relabelled afterwards; each device fills its own D_pi shard.
+            # Labelled once, never relabelled afterwards.
             policy_replay = replay_insert_fifo(ts.policy_replay, {**batch, "reward": reward})
             return ts._replace(model_replay=model_replay, policy_replay=policy_replay), stats
 
@@ -855,12 +768,12 @@ def make_learner(args: Args, env) -> Learner:
         ts, stats = jax.lax.cond(ok, update, skip, ts)
         return ts, (ok, stats)
 
-    # -- policy and critic ----------------------------------------------------------------------
+    # -- policy and critic: Retrace targets, MPO E- and M-step -----------------------------------
     one_truncation = env.episode_length >= T  # two time limits are >= episode_length steps apart
     R = T + 2 if one_truncation else 2 * T  # evaluation rows per trajectory, see value_rows
 
     def policy_losses(policy_params, critic_params, duals, target_policy_params, target_critic_params, batch, noise):
-        B = batch["reward"].shape[0]  # this device's items
+        B = batch["reward"].shape[0]
         states, next_rows = value_rows(norm(batch["obs"]), norm(batch["next_obs"]), batch["truncation"],
                                        one_truncation)
         s = states[:, :T].reshape(B * T, obs_size)
@@ -901,16 +814,14 @@ def make_learner(args: Args, env) -> Learner:
     grad_fn = jax.grad(policy_losses, argnums=(0, 1, 2), has_aux=True)
 
     def policy_update(ts: TrainState, batch, key):
-        """One Retrace critic + MPO policy/dual step on `batch` (this device's B/D share)."""
-        # The action samples of the GLOBAL batch (R rows per item, item-major); each device uses
-        # its own items' rows, so the averaged update is the one on the concatenated batch.
-        noise = jax.random.normal(key, (args.num_action_samples, B * R, act_size))
-        if D > 1:
-            noise = noise.reshape(args.num_action_samples, D, b * R, act_size)
-            noise = jnp.take(noise, jax.lax.axis_index(AXIS), axis=1)
+        """One Retrace critic + MPO policy/dual step on `batch`."""
+        # The action samples of the whole batch (R rows per item, item-major); with D devices each
+        # uses its own items' rows, so the averaged update is the one on the concatenated batch.
+        noise = jax.random.normal(key, (args.num_action_samples, dev.count * B * R, act_size))
+        noise = jnp.take(noise.reshape(args.num_action_samples, dev.count, B * R, act_size), dev.index(), axis=1)
         (g_pi, g_q, g_dual), stats = grad_fn(ts.policy_params, ts.critic_params, ts.duals,
                                              ts.target_policy_params, ts.target_critic_params, batch, noise)
-        g_pi, g_q, g_dual, stats = mean_over_devices((g_pi, g_q, g_dual, stats))
+        g_pi, g_q, g_dual, stats = dev.mean((g_pi, g_q, g_dual, stats))
         up, policy_opt = policy_tx.update(g_pi, ts.policy_opt, ts.policy_params)
         policy_params = optax.apply_updates(ts.policy_params, up)
         up, critic_opt = critic_tx.update(g_q, ts.critic_opt, ts.critic_params)
@@ -927,9 +838,9 @@ def make_learner(args: Args, env) -> Learner:
         return ts, stats
 
     def policy_sample(ts: TrainState, key):
-        """This device's B/D D_pi indices of the policy step with `key`; ok if EVERY device has enough."""
-        idx, ok = replay_sample(ts.policy_replay, local_key(jax.random.split(key)[0]), b, args.m_max)
-        return idx, every_device(ok)
+        """B indices of D_pi items drawn fewer than m_max times, and whether (every device) has B."""
+        idx, ok = replay_sample(ts.policy_replay, dev.own_key(jax.random.split(key)[0]), B, args.m_max)
+        return idx, dev.all(ok)
 
     def policy_step(ts: TrainState, key):
         idx, ok = policy_sample(ts, key)
@@ -945,9 +856,13 @@ def make_learner(args: Args, env) -> Learner:
         ts, stats = jax.lax.cond(ok, update, skip, ts)
         return ts, (ok, stats)
 
-    # -- one iteration --------------------------------------------------------------------------
+    # -- one iteration ----------------------------------------------------------------------------
     def learn(ts: TrainState, model_keys, policy_keys):
-        """All model and policy steps of an iteration; returns ts, (ok, stats) of each kind."""
+        """All model and policy steps of an iteration; returns ts, (ok, stats) of each kind.
+
+        In sequence (K model steps, then the policy steps), or with --interleave-learner-steps as
+        pairs (model step, policy step) in one scan, half the loop trips: policy steps then also
+        draw D_pi items labelled earlier in the same iteration; unequal counts run the surplus last."""
         if not args.interleave_learner_steps:
             ts, model_out = jax.lax.scan(model_step, ts, model_keys)
             ts, policy_out = jax.lax.scan(policy_step, ts, policy_keys)
@@ -960,7 +875,7 @@ def make_learner(args: Args, env) -> Learner:
 
         n = min(k_model, k_policy)
         ts, (model_out, policy_out) = jax.lax.scan(pair, ts, (model_keys[:n], policy_keys[:n]))
-        concat = lambda a, b: jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, b)
+        concat = lambda a, b: jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, b)  # noqa: E731
         if k_model > n:
             ts, rest = jax.lax.scan(model_step, ts, model_keys[n:])
             model_out = concat(model_out, rest)
@@ -972,21 +887,21 @@ def make_learner(args: Args, env) -> Learner:
     def iteration(ts: TrainState):
         ts, traj, fin = collect(ts)
         key, key_insert, key_model, key_policy = jax.random.split(ts.key, 4)
-        ts = ts._replace(key=key, model_replay=replay_insert_random(ts.model_replay, traj, local_key(key_insert)))
+        ts = ts._replace(key=key, model_replay=replay_insert_random(ts.model_replay, traj, dev.own_key(key_insert)))
         ts, (m_ok, m_stats), (p_ok, p_stats) = learn(ts, jax.random.split(key_model, k_model),
                                                       jax.random.split(key_policy, k_policy))
         metrics = {**_masked_mean(m_stats, m_ok), **_masked_mean(p_stats, p_ok)}
-        fin = total(fin)  # episode counts and returns of all devices' actors
+        fin = dev.sum(fin)  # episode counts and returns of all devices' actors
         episodes = fin["episodes"]
         metrics.update({
             "perf/model_updates": jnp.sum(m_ok), "perf/policy_updates": jnp.sum(p_ok),
             "charts/episodes_this_iter": episodes,
             "charts/episode_length": fin["lengths"] / jnp.maximum(episodes, 1),
-            "charts/terminations": total(jnp.sum(traj["terminal"])),
-            "replay/model_size": total(ts.model_replay.size),
-            "replay/model_eligible": total(jnp.sum(replay_eligible(ts.model_replay, args.n_max))),
-            "replay/policy_size": total(ts.policy_replay.size),
-            "replay/policy_eligible": total(jnp.sum(replay_eligible(ts.policy_replay, args.m_max))),
+            "charts/terminations": dev.sum(jnp.sum(traj["terminal"])),
+            "replay/model_size": dev.sum(ts.model_replay.size),
+            "replay/model_eligible": dev.sum(jnp.sum(replay_eligible(ts.model_replay, args.n_max))),
+            "replay/policy_size": dev.sum(ts.policy_replay.size),
+            "replay/policy_eligible": dev.sum(jnp.sum(replay_eligible(ts.policy_replay, args.m_max))),
         })
         for i, t in enumerate(tasks):
             metrics[f"task/{t}_return"] = fin["returns"][i] / jnp.maximum(episodes, 1)
@@ -995,12 +910,60 @@ def make_learner(args: Args, env) -> Learner:
 
     parts = (model_step, policy_step, model_sample, policy_sample, model_update, policy_update, policy, critic, world_model,
              (np.asarray(low), np.asarray(high)), D)
-    if D == 1:
-        one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-        return Learner(jax.jit(init), jax.jit(iteration, donate_argnums=0), *parts, one,
-                       lambda fn, out_specs=None, **kw: jax.jit(fn, **kw))
+    if D > 1:
+        return data_parallel(init, iteration, parts, D)
+    one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return Learner(jax.jit(init), jax.jit(iteration, donate_argnums=0), *parts, one,
+                   lambda fn, out_specs=None, **kw: jax.jit(fn, **kw))
 
-    # -- D devices: the same per-device functions under shard_map ----------------------------
+
+# =============================================================================================
+# Data parallel over D devices (skip on one device): the iteration above under jax.shard_map
+# =============================================================================================
+AXIS = "data"
+# Split along their leading axis (actors, replay slots); every other TrainState field (params,
+# optimisers, duals, step counters, RNG key) is replicated.
+SHARDED_FIELDS = ("env_state", "ep_return", "ep_length", "model_replay", "policy_replay")
+
+
+def resolve_num_devices(args: Args) -> int:
+    """D: --num-devices, or all visible devices for 0."""
+    return args.num_devices or jax.device_count()
+
+
+def mesh_devices(D: int) -> Devices:
+    """The collectives of D devices on the mesh axis AXIS (JAX's own, inside shard_map).
+
+    Each device runs N/D actors and holds 1/D of each replay (its own counters, FIFO pointer,
+    random replacement); per step it samples its own B/D eligible items, so the batch is still B
+    = D * B/D, and gradients are averaged (`pmean`), which is one step on the concatenated batch
+    because every loss is a mean over it. K is unchanged, so each trajectory is still drawn ~32
+    times. An update runs only when every shard holds >= B/D eligible items."""
+    return Devices(
+        count=D, index=lambda: jax.lax.axis_index(AXIS),
+        own_key=lambda key: jax.random.fold_in(key, jax.lax.axis_index(AXIS)),
+        mean=lambda tree: jax.lax.pmean(tree, AXIS), sum=lambda tree: jax.lax.psum(tree, AXIS),
+        max=lambda x: jax.lax.pmax(x, AXIS), all=lambda ok: jax.lax.pmin(ok.astype(jnp.int32), AXIS) > 0)
+
+
+def state_specs(ts: TrainState) -> TrainState:
+    """The PartitionSpec of every TrainState leaf."""
+    P = jax.sharding.PartitionSpec
+    return TrainState(*[jax.tree.map(lambda _: P(AXIS) if name in SHARDED_FIELDS else P(), v)
+                        for name, v in zip(TrainState._fields, ts)])
+
+
+def _map_replay_counters(ts: TrainState, f) -> TrainState:
+    """Apply f to both replays' size and ptr: globally they are [D] (one per shard), inside
+    shard_map each device sees its [1] slice, and the replay code wants a scalar."""
+    g = lambda r: r._replace(size=f(r.size), ptr=f(r.ptr))  # noqa: E731
+    return ts._replace(model_replay=g(ts.model_replay), policy_replay=g(ts.policy_replay))
+
+
+def data_parallel(init, iteration, parts: tuple, D: int) -> Learner:
+    """The Learner of D devices: the per-device `init` and `iteration` (built with `mesh_devices`)
+    on a one-axis mesh. Parameters, optimiser states, duals and the RNG key are replicated
+    (checkpoints and snapshots store one copy)."""
     P = jax.sharding.PartitionSpec
     mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:D]), (AXIS,))
     specs = state_specs(jax.eval_shape(init, jax.random.PRNGKey(0)))
@@ -1031,20 +994,36 @@ def make_learner(args: Args, env) -> Learner:
                    *parts, sharding, distribute)
 
 
-# Fields of `Args` that do not change the compiled computation (logging, saving, run length).
-_NOT_COMPUTATION = set(RUN_LENGTH_FLAGS) | set(EVAL_FLAGS) | {"exp_name", "seed", "run_root", "resume", "wandb_project_name",
-                                             "wandb_entity", "snapshot_every_episodes"}
-_LEARNERS: dict = {}  # computation config -> (env, Learner): runs in one process compile once
-
-
-def get_learner(args: Args):
-    """(env, Learner) for `args`, reused across runs of one process with the same computation."""
-    args = dataclasses.replace(args, num_devices=resolve_num_devices(args))  # 0 and the visible count: one learner
-    key = json.dumps({k: v for k, v in dataclasses.asdict(args).items() if k not in _NOT_COMPUTATION}, sort_keys=True)
-    if key not in _LEARNERS:
-        env = make_env(args)
-        _LEARNERS[key] = (env, make_learner(args, env))
-    return _LEARNERS[key]
+# =============================================================================================
+# Training loop
+# =============================================================================================
+def validate_args(args: Args) -> None:
+    """Raise a one-line ValueError for settings that cannot run."""
+    common.check_flags(args, positive=[
+        "num_envs", "traj_len", "model_replay_size", "policy_replay_size", "n_max", "m_max", "batch_size",
+        "total_episodes", "num_action_samples", "target_update_period", "snapshot_every_episodes", "eval_rollouts",
+        "samples_per_insert", "model_lr", "policy_lr", "critic_lr", "dual_lr", "eta_r", "epsilon", "epsilon_mean",
+        "epsilon_stddev", "policy_init_scale"],
+        non_negative=["max_iterations", "checkpoint_every", "checkpoint_every_s", "stop_after_s", "eval_snapshot_chunk",
+                      "eval_every_snapshots", "policy_steps_ratio"],
+        unit_interval=["discount", "retrace_lambda"])
+    if args.batch_size > min(args.model_replay_size, args.policy_replay_size):
+        raise ValueError(f"--batch-size {args.batch_size} exceeds a replay size "
+                         f"({args.model_replay_size}, {args.policy_replay_size})")
+    if args.num_envs > args.model_replay_size:
+        raise ValueError(f"--num-envs {args.num_envs} exceeds --model-replay-size "
+                         f"{args.model_replay_size}: one collect must fit into D_M")
+    if args.episode_length is not None and args.episode_length <= 0:
+        raise ValueError(f"--episode-length must be positive, got {args.episode_length}")
+    if args.num_devices < 0:
+        raise ValueError(f"--num-devices must be >= 0 (0: all visible), got {args.num_devices}")
+    d = resolve_num_devices(args)
+    for name in ["num_envs", "batch_size", "model_replay_size", "policy_replay_size"]:
+        if getattr(args, name) % d:
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)} is not divisible by "
+                             f"--num-devices {d}: every device holds an equal share")
+    if d > jax.device_count():
+        raise ValueError(f"--num-devices {d} but only {jax.device_count()} device(s) visible")
 
 
 def parse_env_config(items: Sequence[str]) -> dict:
@@ -1068,23 +1047,22 @@ def make_env(args: Args):
     return envs.make(args.env, **overrides)
 
 
-def reward_dim_weights(args: Args, env) -> np.ndarray:
-    """[state_dim] 0/1: the dimensions whose error the curiosity reward counts (--reward-exclude)."""
-    unknown = sorted(set(args.reward_exclude) - set(env.obs_slices))
-    if unknown:
-        raise ValueError(f"--reward-exclude {' '.join(unknown)}: not an observation group of {args.env}; "
-                         f"groups: {' '.join(env.obs_slices)}")
-    w = np.ones(env.observation_size, np.float32)
-    for name in args.reward_exclude:
-        w[env.obs_slices[name]] = 0.0
-    if not w.any():
-        raise ValueError("--reward-exclude leaves no observation dimension for the curiosity reward")
-    return w
+# Fields of `Args` that do not change the compiled computation (logging, saving, run length).
+_NOT_COMPUTATION = set(RUN_LENGTH_FLAGS) | set(EVAL_FLAGS) | {"exp_name", "seed", "run_root", "resume", "wandb_project_name",
+                                             "wandb_entity", "snapshot_every_episodes"}
+_LEARNERS: dict = {}  # computation config -> (env, Learner): runs in one process compile once
 
 
-# =============================================================================================
-# Training loop
-# =============================================================================================
+def get_learner(args: Args):
+    """(env, Learner) for `args`, reused across runs of one process with the same computation."""
+    args = dataclasses.replace(args, num_devices=resolve_num_devices(args))  # 0 and the visible count: one learner
+    key = json.dumps({k: v for k, v in dataclasses.asdict(args).items() if k not in _NOT_COMPUTATION}, sort_keys=True)
+    if key not in _LEARNERS:
+        env = make_env(args)
+        _LEARNERS[key] = (env, make_learner(args, env))
+    return _LEARNERS[key]
+
+
 def args_from_config(config: dict) -> Args:
     """The Args of a saved run config (config.json or a bank's), ignoring unknown keys."""
     known = {f.name for f in dataclasses.fields(Args)}
@@ -1105,9 +1083,6 @@ def _resume_args(cli: Args) -> Args:
     return dataclasses.replace(args, resume=cli.resume, **changes)
 
 
-# =============================================================================================
-# Emergence timelines and videos: every snapshot on every task (paper Figs 3, 4)
-# =============================================================================================
 @functools.lru_cache(maxsize=None)
 def _mean_policy_fn(low: tuple, high: tuple):
     """policy_fn(params, obs) for `common.evaluate_policies`; cached so that one function object
@@ -1130,99 +1105,15 @@ def evaluate_snapshots(env, obs_bounds, params, key, num_rollouts: int, snapshot
 
 def evaluate_run(run_dir: str, args: Args) -> dict:
     """Evaluate a run's whole bank: writes timeline.csv, timeline.png (and videos) into run_dir."""
-    bank = common.load_bank(os.path.join(run_dir, "bank"))
-    saved = args_from_config(bank.config)
-    saved = dataclasses.replace(saved, num_devices=0)  # evaluation runs on one device; any machine will do
+    bank = load_bank(os.path.join(run_dir, "bank"))
+    saved = dataclasses.replace(args_from_config(bank.config), num_devices=0)  # evaluation runs on one device
     env, _ = get_learner(saved)  # the training run's env object: its compiled evaluator is reused
-    t0 = time.time()
-    results = evaluate_snapshots(env, bank.obs_bounds, bank.params, jax.random.PRNGKey(saved.seed), args.eval_rollouts,
-                                 args.eval_snapshot_chunk)
-    common.write_timeline_csv(os.path.join(run_dir, common.TIMELINE_CSV), bank.episodes, results)
-    common.plot_timeline(os.path.join(run_dir, common.TIMELINE_PNG), bank.episodes, results, tasks=env.task_names,
-                         title=f"SelMo {bank.env}: {len(bank)} snapshots x {args.eval_rollouts} rollouts")
-    print(f"evaluated {len(bank)} snapshots x {args.eval_rollouts} rollouts in {time.time() - t0:.1f} s: "
-          f"{os.path.join(run_dir, common.TIMELINE_CSV)}, {common.TIMELINE_PNG}")
+    policy_fn = mean_policy_fn(bank.obs_bounds)
+    results = common.evaluate_bank(run_dir, env, bank, policy_fn, jax.random.PRNGKey(saved.seed), args.eval_rollouts,
+                                   args.eval_snapshot_chunk, title=f"SelMo {bank.env}")
     if args.capture_video:
-        write_videos(run_dir, env, bank, results, args)
+        common.write_snapshot_videos(run_dir, env, bank, results, policy_fn, args.video_at_episodes, args.video_best_on)
     return results
-
-
-def write_videos(run_dir: str, env, bank: common.Bank, results: dict, args: Args) -> list[str]:
-    """mp4 of each chosen snapshot (policy mean, one episode) and a labelled side-by-side montage."""
-    chosen = common.select_snapshots(bank.episodes, results, args.video_at_episodes, args.video_best_on)
-    if not chosen:  # nothing asked for: the start, the middle and the end of the run
-        n = len(bank)
-        chosen = common.select_snapshots(bank.episodes, None, [int(bank.episodes[i]) for i in sorted({0, n // 2, n - 1})])
-    os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
-    fps = 1.0 / env.ctrl_dt
-    clips, paths = [], []
-    for i, label in chosen:
-        frames = common.rollout_frames(env, mean_policy_fn(bank.obs_bounds), common.take_snapshot(bank.params, i),
-                                       jax.random.PRNGKey(i))
-        path = os.path.join(run_dir, "videos", f"snapshot_{i:04d}_episode_{int(bank.episodes[i])}.mp4")
-        common.write_video(path, frames, fps=fps)
-        clips.append(frames)
-        paths.append(path)
-        print(f"video: {path} ({label})")
-    if len(clips) > 1:
-        path = os.path.join(run_dir, "videos", "montage.mp4")
-        common.write_video(path, common.montage(clips, [label for _, label in chosen]), fps=fps)
-        paths.append(path)
-        print(f"video: {path}")
-    return paths
-
-
-# What an iteration costs on a 2-core CPU (jaxlib 0.10.2), measured:
-#  - OP3 at the default size (1024 envs x 50 steps, 512 + 512 updates of B = 64 x T = 50), the
-#    README's 2026-12-17 run: 15 min 40 s for the first iteration (940 s), after a 79 s compile.
-#  - OP3's collect alone, 2026-12-18: 64 envs x 50 steps with 1 + 1 updates (--samples-per-insert 1)
-#    took 8.0-10.1 s per iteration, ~400 env steps/s, with another test run on the same 2 cores.
-#  - JACO's env alone (BENCHMARKS.md, bench_envs at 32 envs, 2026-12-17): ~480 control steps/s.
-# The learner's share is the rest of the 940 s: (940 - 51,200 / 400) / 1024 = 0.793 s per update
-# of 64 x 50 transitions. A size is scaled from these by its env steps and by its updates x B x T;
-# JACO's learner takes OP3's update cost (its networks differ only in input and output widths).
-# Check, 2026-12-18: the OP3 quick look below scales to 59 s per iteration and measured 81-86 s
-# per iteration while another test run shared the 2 cores (load average 3.4).
-CPU_ENV_STEPS_PER_S = {"op3": 400.0, "jaco": 480.0}
-CPU_UPDATE_S = 0.793  # one model or policy update of 64 trajectories x 50 steps
-CPU_MEASURED_CORES = 2
-# A run small enough to watch on a CPU; JACO at 32 envs, below the size that hangs (README, Known problem).
-QUICK_LOOK = dict(num_envs=64, total_episodes=2000, model_replay_size=4096, policy_replay_size=4096)
-QUICK_LOOK_ENVS = {"jaco": 32}
-
-
-def cpu_iteration_s(env_name: str, num_envs: int, traj_len: int, updates: int, batch_size: int) -> float:
-    """Seconds per iteration on 2 CPU cores, scaled from the measurements above."""
-    env_s = num_envs * traj_len / CPU_ENV_STEPS_PER_S.get(env_name, CPU_ENV_STEPS_PER_S["op3"])
-    return env_s + updates * (batch_size / 64) * (traj_len / 50) * CPU_UPDATE_S
-
-
-def _duration(s: float) -> str:
-    s = round(s)
-    if s < 90:
-        return f"{s:.0f} s"
-    if s < 5400:
-        return f"{s // 60:.0f} min {s % 60:.0f} s"
-    return f"{s / 3600:.1f} h" if s < 172800 else f"{s / 86400:.1f} days"
-
-
-def cpu_expectation(args: Args, episode_length: int, k_model: int, k_policy: int) -> str:
-    """Two lines, printed before compiling on a CPU: what an iteration and the run will take, and
-    the flags of a quick look."""
-    it_s = cpu_iteration_s(args.env, args.num_envs, args.traj_len, k_model + k_policy, args.batch_size)
-    iterations = math.ceil(args.total_episodes * episode_length / (args.num_envs * args.traj_len))
-    quick = {**QUICK_LOOK, "num_envs": QUICK_LOOK_ENVS.get(args.env, QUICK_LOOK["num_envs"])}
-    q = Args(env=args.env, **quick)
-    quick_s = cpu_iteration_s(q.env, q.num_envs, q.traj_len, sum(learner_steps(q)), q.batch_size)
-    flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in quick.items())
-    hang = ("; JACO above 32 envs has hung on 2 cores (README, Known problem)"
-            if args.env == "jaco" and args.num_envs > 32 else "")
-    return (f"CPU ({os.cpu_count()} cores): an iteration of this size takes about {_duration(it_s)} on "
-            f"{CPU_MEASURED_CORES} cores (measured at the default size, scaled), the episode count moves when one "
-            f"ends, and this run needs up to {iterations} iterations ({_duration(iterations * it_s)}) once episodes "
-            f"are full length{hang}.\n"
-            f"For a quick look on a CPU: python selmo_mjx.py --env {args.env} {flags} "
-            f"(about {_duration(quick_s)} per iteration)")
 
 
 def train(args: Args, progress: bool = True) -> str:
@@ -1366,6 +1257,59 @@ def train(args: Args, progress: bool = True) -> str:
     if args.evaluate_at_end and finished:  # a --stop-after-s chunk of a longer run is not the end
         evaluate_run(run_dir, args)
     return run_dir
+
+
+# What an iteration costs on a 2-core CPU (jaxlib 0.10.2), measured:
+#  - OP3 at the default size (1024 envs x 50 steps, 512 + 512 updates of B = 64 x T = 50), the
+#    README's 2026-12-17 run: 15 min 40 s for the first iteration (940 s), after a 79 s compile.
+#  - OP3's collect alone, 2026-12-18: 64 envs x 50 steps with 1 + 1 updates (--samples-per-insert 1)
+#    took 8.0-10.1 s per iteration, ~400 env steps/s, with another test run on the same 2 cores.
+#  - JACO's env alone (BENCHMARKS.md, bench_envs at 32 envs, 2026-12-17): ~480 control steps/s.
+# The learner's share is the rest of the 940 s: (940 - 51,200 / 400) / 1024 = 0.793 s per update
+# of 64 x 50 transitions. A size is scaled from these by its env steps and by its updates x B x T;
+# JACO's learner takes OP3's update cost (its networks differ only in input and output widths).
+# Check, 2026-12-18: the OP3 quick look below scales to 59 s per iteration and measured 81-86 s
+# per iteration while another test run shared the 2 cores (load average 3.4).
+CPU_ENV_STEPS_PER_S = {"op3": 400.0, "jaco": 480.0}
+CPU_UPDATE_S = 0.793  # one model or policy update of 64 trajectories x 50 steps
+CPU_MEASURED_CORES = 2
+# A run small enough to watch on a CPU; JACO at 32 envs, below the size that hangs (README, Known problem).
+QUICK_LOOK = dict(num_envs=64, total_episodes=2000, model_replay_size=4096, policy_replay_size=4096)
+QUICK_LOOK_ENVS = {"jaco": 32}
+
+
+def cpu_iteration_s(env_name: str, num_envs: int, traj_len: int, updates: int, batch_size: int) -> float:
+    """Seconds per iteration on 2 CPU cores, scaled from the measurements above."""
+    env_s = num_envs * traj_len / CPU_ENV_STEPS_PER_S.get(env_name, CPU_ENV_STEPS_PER_S["op3"])
+    return env_s + updates * (batch_size / 64) * (traj_len / 50) * CPU_UPDATE_S
+
+
+def _duration(s: float) -> str:
+    s = round(s)
+    if s < 90:
+        return f"{s:.0f} s"
+    if s < 5400:
+        return f"{s // 60:.0f} min {s % 60:.0f} s"
+    return f"{s / 3600:.1f} h" if s < 172800 else f"{s / 86400:.1f} days"
+
+
+def cpu_expectation(args: Args, episode_length: int, k_model: int, k_policy: int) -> str:
+    """Two lines, printed before compiling on a CPU: what an iteration and the run will take, and
+    the flags of a quick look."""
+    it_s = cpu_iteration_s(args.env, args.num_envs, args.traj_len, k_model + k_policy, args.batch_size)
+    iterations = math.ceil(args.total_episodes * episode_length / (args.num_envs * args.traj_len))
+    quick = {**QUICK_LOOK, "num_envs": QUICK_LOOK_ENVS.get(args.env, QUICK_LOOK["num_envs"])}
+    q = Args(env=args.env, **quick)
+    quick_s = cpu_iteration_s(q.env, q.num_envs, q.traj_len, sum(learner_steps(q)), q.batch_size)
+    flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in quick.items())
+    hang = ("; JACO above 32 envs has hung on 2 cores (README, Known problem)"
+            if args.env == "jaco" and args.num_envs > 32 else "")
+    return (f"CPU ({os.cpu_count()} cores): an iteration of this size takes about {_duration(it_s)} on "
+            f"{CPU_MEASURED_CORES} cores (measured at the default size, scaled), the episode count moves when one "
+            f"ends, and this run needs up to {iterations} iterations ({_duration(iterations * it_s)}) once episodes "
+            f"are full length{hang}.\n"
+            f"For a quick look on a CPU: python selmo_mjx.py --env {args.env} {flags} "
+            f"(about {_duration(quick_s)} per iteration)")
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
