@@ -8,6 +8,7 @@ a padded last chunk, every single snapshot alone, a permuted bank) and the singl
 whose compiles are cheap; the code path does not depend on the env.
 """
 
+import json
 import math
 import os
 
@@ -388,6 +389,47 @@ def test_file_digests_find_a_truncated_changed_or_missing_file(tmp_path):
     common.write_file_digests(folder)
     (folder / "state" / "d" / "a").unlink()
     assert common.file_digest_problem(folder) == os.path.join("state", "d", "a") + " missing"
+
+
+def test_checkpoint_round_trip_from_shapes_and_what_it_refuses(tmp_path):
+    """One format for all three scripts: any pytree (zero-size leaves too) restored into a template
+    of arrays or of shapes; one line for a missing, older, damaged or other-config checkpoint."""
+    run = str(tmp_path / "run")
+    state = {"a": jnp.arange(3.0), "empty": jnp.zeros((0, 2)), "n": jnp.ones((2,), jnp.int32)}
+    common.save_checkpoint(run, 5, state, {"iteration": 5})
+    got, meta = common.restore_checkpoint(run, jax.eval_shape(lambda: state), "x_mjx.py")
+    assert meta == {"iteration": 5} and got["empty"].shape == (0, 2)
+    for k in state:
+        np.testing.assert_array_equal(got[k], state[k])
+    assert common.latest_checkpoint(run, "x_mjx.py") == 5
+    with pytest.raises(common.CheckpointError, match="does not match this config|from another config"):
+        common.restore_checkpoint(run, {**state, "a": jnp.zeros(4)}, "x_mjx.py")
+    # rhpo_mjx.py's checkpoints from before the leaf checksums (and their file digests) still restore
+    folder = os.path.join(run, "checkpoints", "5")
+    with open(os.path.join(folder, "meta", "metadata")) as f:
+        old = {k: v for k, v in json.load(f).items() if k != "checksums"}
+    with open(os.path.join(folder, "meta", "metadata"), "w") as f:
+        json.dump(old, f)
+    os.remove(os.path.join(folder, common.FILE_DIGESTS))
+    assert common.restore_checkpoint(run, state, "x_mjx.py")[1] == {"iteration": 5}
+    # values that orbax reads back without complaint but that differ from what was saved (here the
+    # recorded checksums are off instead, and the file digests gone): the leaf checksums catch it
+    common.save_checkpoint(run, 6, state, {"iteration": 6})
+    folder = os.path.join(run, "checkpoints", "6")
+    with open(os.path.join(folder, "meta", "metadata")) as f:
+        meta6 = json.load(f)
+    with open(os.path.join(folder, "meta", "metadata"), "w") as f:
+        json.dump({**meta6, "checksums": [c + 1 for c in meta6["checksums"]]}, f)
+    os.remove(os.path.join(folder, common.FILE_DIGESTS))
+    with pytest.raises(common.CheckpointError, match="checksum mismatch"):
+        common.restore_checkpoint(run, state, "x_mjx.py")
+    # sacx_mjx.py's old single-file format: one line that says so
+    old_run = tmp_path / "old_sacx"
+    old_run.mkdir()
+    (old_run / common.OLD_SACX_CHECKPOINT).write_bytes(b"msgpack")
+    with pytest.raises(common.CheckpointError, match="written by the old checkpoint format of sacx_mjx.py") as e:
+        common.restore_checkpoint(str(old_run), state, "sacx_mjx.py")
+    assert "\n" not in str(e.value)
 
 
 def test_quiet_third_party_moves_warnings_to_a_file_and_keeps_errors(tmp_path):
