@@ -1,9 +1,10 @@
-"""Shared helpers of selmo_mjx.py, rhpo_mjx.py and sacx_mjx.py: evaluation, plots, videos, atomic I/O,
-and the plumbing of a long command-line run (flag checks, checkpoint timing, progress, quiet logs).
+"""Shared infrastructure of selmo_mjx.py, rhpo_mjx.py and sacx_mjx.py, none of it the algorithms: the
+snapshot bank, checkpoints, evaluation, plots, videos, atomic I/O, and the plumbing of a long
+command-line run (flag checks, checkpoint timing, progress, quiet logs).
 
-DESIGN.md allows one small helpers module because three scripts need the same evaluation protocol
-and the same plots; everything here is a pure function of its arguments (no state, no side effects
-at import; matplotlib is used through its object API and the Agg canvas, never pyplot, so importing
+DESIGN.md allows one small helpers module because three scripts need the same checkpoint I/O,
+evaluation protocol and plots; everything here is a function of its arguments and the files it is
+pointed at (no state, no side effects at import; matplotlib is used through its object API and the Agg canvas, never pyplot, so importing
 this module does not touch the global backend). The exceptions are the run plumbing's
 `keep_redrawing` and `quiet_third_party`, which act on a progress bar and on loggers until undone.
 
@@ -15,13 +16,18 @@ Contents, top to bottom:
     (`checkpoint_due`), the resume of a run without a checkpoint (`no_checkpoint_message`), a
     progress bar that moves during a long iteration (`keep_redrawing`), third-party warnings off
     the terminal (`quiet_third_party`)
+  - the snapshot bank, THE bank format: a manifest and sha256-checked msgpack chunks of stacked
+    policy params (`bank_create`, `bank_append`, `bank_truncate`, `load_bank`, `export_bank`)
+  - checkpoints, THE checkpoint format of all three scripts: orbax, atomic, with leaf checksums
+    and file digests (`save_checkpoint`, `restore_checkpoint`, `latest_checkpoint`)
   - offscreen rendering: is it there, and what to install if not (`offscreen_gl_problem`)
-  - batched policy evaluation of a whole snapshot bank (`evaluate_policies`, `rollout`)
+  - batched policy evaluation of a whole snapshot bank (`evaluate_policies`, `rollout`,
+    `evaluate_bank`, which writes a run's emergence timeline)
   - smoothing (`exponential_smooth`), the one filter every plot uses
   - emergence timelines, paper Figs 3/4 (`write_timeline_csv`, `read_timeline_csv`, `plot_timeline`)
-  - learning curves, paper Fig 5 (`write_learning_curve_csv`, `read_learning_curve_csv`,
-    `plot_learning_curves`)
-  - videos (`rollout_frames`, `write_video`, `montage`, `select_snapshots`)
+  - learning curves, paper Fig 5 (`write_learning_curve_csv`, `log_learning_curves`,
+    `read_learning_curve_csv`, `plot_learning_curves`)
+  - videos (`rollout_frames`, `write_video`, `montage`, `select_snapshots`, `write_snapshot_videos`)
   - a CLI: `python common.py plot-curves --out fig5.png early=runs/a,runs/b none=runs/c`
            `python common.py plot-timeline runs/x/timeline.csv --out runs/x/timeline.png`
 
@@ -1010,6 +1016,22 @@ def write_learning_curve_csv(path: str | os.PathLike, rows: Iterable[Mapping[str
         for col, v in zip(columns, values):
             col.append(v)
     atomic_write_text(path, _csv_text(LEARNING_CURVE_COLUMNS, [np.asarray(c) for c in columns]))
+
+
+def log_learning_curves(run_dirs: Sequence[str], writers: Sequence[Any], rows: list[list[dict]],
+                        results: Mapping[str, np.ndarray], task: str, tasks: Sequence[str], env_steps: int,
+                        episodes: Sequence[int], wall_time: float) -> None:
+    """One evaluation of several seeds' policies (`evaluate_policies` results, seed i at index i):
+    each seed's learning-curve row (appended to rows[i], rewritten to its run's LEARNING_CURVE_CSV)
+    and its TensorBoard scalars eval/{t}_return_mean for each of `tasks` and eval/{task}_return_std."""
+    for i, (run_dir, w) in enumerate(zip(run_dirs, writers)):
+        row = dict(env_steps=env_steps, episodes=episodes[i], eval_return_mean=float(results[f"{task}_mean"][i]),
+                   eval_return_std=float(results[f"{task}_std"][i]), wall_time=round(wall_time, 3))
+        rows[i].append(row)
+        write_learning_curve_csv(os.path.join(run_dir, LEARNING_CURVE_CSV), rows[i])
+        for t in tasks:
+            w.add_scalar(f"eval/{t}_return_mean", float(results[f"{t}_mean"][i]), env_steps)
+        w.add_scalar(f"eval/{task}_return_std", row["eval_return_std"], env_steps)
 
 
 def learning_curve_path(run: str | os.PathLike) -> Path:

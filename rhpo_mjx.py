@@ -35,14 +35,16 @@ Learning (off-policy, one FIFO replay of T-step trajectories, every trajectory s
            and per-dimension Gaussian KLs of the trainable component's mean and stddev (the frozen
            components' KLs are identically 0). With K = 0, L_cat vanishes and this is acme's MPO.
 
-Choices (also in `Args` docstrings): eps_cat = 1e-4 (see `epsilon_categorical`); evaluation runs the
-most likely component's mean (see `eval_policy`); trainable component at index 0.
+Choices: eps_cat = 1e-4 (why: `rhpo_policy_loss`); evaluation runs the most likely component's mean
+(`deterministic_action`); trainable component at index 0. The Gaussian math, Retrace and the MPO
+pieces are a copy of selmo_mjx.py's (tests/test_mpo_copies.py keeps them equal).
 
 One jitted `iteration`: T-step collection in all envs, FIFO insert, K learner steps in a lax.scan
 (K = num_envs * samples_per_insert / batch_size); state donated. With --num-seeds S the learners are
 vmapped over seeds and the S * num_envs envs step as one batch. TensorBoard always, W&B with --track,
 tqdm with env steps/s, updates/s and ETA, learning-curve CSV (common.LEARNING_CURVE_CSV) in the run
-directory, orbax checkpoints of the full state (replay, envs, RNG) that resume exactly.
+directory, checkpoints of the full state (replay, envs, RNG) that resume exactly (common.py's, as the
+snapshot bank it reads).
 """
 
 from __future__ import annotations
@@ -79,11 +81,7 @@ class Args:
     seed: int = 1
     """Seed of networks, env resets, sampling, and (unless --skill-seed) the snapshot draw."""
     num_seeds: int = 1
-    """Train seeds seed, seed+1, ..., seed+num_seeds-1 side by side in this one process (paper
-    Fig 5: 5 seeds). Each seed has its own skills, networks, replay and envs and its own run
-    directory, written as a single-seed run would be (its checkpoint resumes as one); the learners
-    are batched with jax.vmap and all seeds' envs step as one batch. Evaluation rollouts of all
-    seeds start from the first seed's evaluation key (common random starts)."""
+    """Train seeds seed .. seed+num_seeds-1 side by side in one process, one run directory each (README, "seeds")."""
     run_root: str = "runs"
     """Folder of the run directories runs/{env}__{exp_name}__{seed}__{int(time)}."""
     track: bool = False
@@ -93,14 +91,11 @@ class Args:
     wandb_entity: Optional[str] = None
     """W&B entity (team)."""
     resume: Optional[str] = None
-    """Run directory to continue exactly from its latest checkpoint. Its saved config is used;
-    only total_env_steps, checkpoint_every, checkpoint_every_s and track from this command line
-    override it."""
+    """Run directory to continue exactly; its config is used, overridden only by RUN_LENGTH_FLAGS."""
 
     # -- skills --
     bank: Optional[str] = None
-    """SelMo snapshot bank: a selmo_mjx.py run directory (uses its bank/), a bank folder, or the
-    bank's manifest.json. Not needed with --phase none."""
+    """SelMo snapshot bank: a selmo_mjx.py run directory, its bank/ folder or manifest.json (not with --phase none)."""
     phase: Literal["early", "mid", "late", "none"] = "mid"
     """Interval of the bank the K skills are drawn from; none = no skills (plain MPO baseline)."""
     early: tuple[int, int] = (0, 10_000)
@@ -138,8 +133,7 @@ class Args:
     max_samples_per_traj: int = 32
     """A trajectory is sampled at most this many times (paper: m_max = 32)."""
     samples_per_insert: float = 32.0
-    """Learner steps per iteration K = round(num_envs * this / batch_size): each trajectory is
-    drawn ~this many times, i.e. up to its cap."""
+    """Each inserted trajectory is drawn about this many times (`learner_steps`)."""
     learning_starts: int = 1000
     """Trajectories in the replay before the learner runs (never learn on a starved replay)."""
 
@@ -149,8 +143,7 @@ class Args:
     high_level_hidden: tuple[int, ...] = (256, 256)
     """Categorical high level's own MLP (elu) on the normalised observation."""
     critic_hidden: tuple[int, ...] = (512, 512, 256)
-    """Critic [tanh(input), 512, elu, 512, elu, 256, 1]; as in the paper, no nonlinearity between
-    the last two layers."""
+    """Critic [tanh(input), 512, elu, 512, elu, 256, 1] (no nonlinearity before the output, as in the paper)."""
     policy_init_scale: float = 0.7
     """Initial stddev of the trainable component (acme: 0.7)."""
     policy_min_scale: float = 1e-6
@@ -178,15 +171,7 @@ class Args:
     epsilon_stddev: float = 1e-6
     """KL bound on the trainable component's stddev, per action dimension (acme: 1e-6)."""
     epsilon_categorical: float = 1e-4
-    """KL bound on the categorical high level, KL(w_target(s) || w(s)) averaged over states. Small
-    on purpose: before the critic is informative the E-step weights are noise, and a categorical
-    that moves fast collapses onto whichever component the noise favoured; a component whose
-    weight is ~0 is never sampled in the E-step again and cannot win weight back. How slow it is:
-    the bound is relative to the target policy (copied every 100 learner steps), so one period
-    moves w by a Fisher-Rao length of about sqrt(2 * 1e-4) = 0.014, while uniform-over-6 to
-    one-hot is 2 arccos(6^-1/2) = 2.3 long: >= ~160 periods = 16K learner steps = ~32 iterations
-    = ~1.6M env steps at 1024 envs (8% of the default run). Slow enough to wait for the critic,
-    fast enough to commit within a run. (A choice; the SelMo paper gives no RHPO bounds.)"""
+    """KL bound on the categorical high level, KL(w_target(s) || w(s)); small on purpose (`rhpo_policy_loss`)."""
     init_log_temperature: float = 10.0
     """Initial temperature dual, softplus space (acme: 10)."""
     init_log_alpha_mean: float = 10.0
@@ -204,20 +189,15 @@ class Args:
 
     # -- evaluation, saving --
     eval_every: int = 4
-    """Iterations between evaluations (4 x 1024 x 50 ~ 2e5 env steps, SAC-X's spacing); also after
-    the first and the last iteration."""
+    """Iterations between evaluations (~2e5 env steps, SAC-X's spacing); also after the first and the last."""
     eval_rollouts: int = 20
     """Full episodes per evaluation (paper protocol: 20)."""
     eval_policy: Literal["argmax_component", "mixture_mean"] = "argmax_component"
-    """Deterministic evaluation policy: the mean of the component the high level rates most likely
-    (default: the action the agent's most likely mode takes; a skill's mean stays a skill's
-    action), or the mixture mean sum_c w_c mu_c (blends skills into actions none of them takes)."""
+    """Evaluation action: the mean of the most likely component, or the mixture mean (`deterministic_action`)."""
     checkpoint_every: int = 25
     """Iterations between full-state checkpoints (0: only at the end)."""
     checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
-    """Also checkpoint after the first iteration that ends this many seconds after the last
-    checkpoint (or the start), so that a crash loses minutes on a slow machine too; 0: by
-    iterations only."""
+    """Also checkpoint once this many seconds have passed since the last one (0: by iterations only)."""
 
 
 RUN_LENGTH_FLAGS = ("total_env_steps", "checkpoint_every", "checkpoint_every_s", "track")
@@ -226,112 +206,6 @@ _NOT_COMPUTATION = set(RUN_LENGTH_FLAGS) | {"exp_name", "seed", "run_root", "res
                                              "wandb_entity", "bank", "phase", "early", "mid", "late",
                                              "skill_seed", "allow_partial_interval", "eval_every",
                                              "eval_rollouts"}
-
-
-def validate_args(args: Args) -> None:
-    """One-line ValueError for settings that cannot run."""
-    common.check_flags(args, positive=[
-        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "max_samples_per_traj",
-        "num_action_samples", "target_update_period", "eval_every", "eval_rollouts", "samples_per_insert", "policy_lr",
-        "critic_lr", "dual_lr", "epsilon", "epsilon_mean", "epsilon_stddev", "epsilon_categorical", "policy_init_scale"],
-        non_negative=["checkpoint_every", "checkpoint_every_s"], unit_interval=["discount", "retrace_lambda"])
-    common.check_seeds_and_replay(args)
-    if args.phase != "none" and args.num_skills <= 0:
-        raise ValueError(f"--num-skills must be positive with --phase {args.phase}, got {args.num_skills}")
-    for phase in ("early", "mid", "late"):
-        lo, hi = getattr(args, phase)
-        if not 0 <= lo < hi:
-            raise ValueError(f"--{phase} interval must satisfy 0 <= lo < hi, got ({lo}, {hi})")
-
-
-def learner_steps(args: Args) -> int:
-    """Learner steps per iteration (each iteration inserts num_envs trajectories)."""
-    return max(1, round(args.num_envs * args.samples_per_insert / args.batch_size))
-
-
-# =============================================================================================
-# Skills: snapshots from a SelMo bank
-# =============================================================================================
-class Skills(NamedTuple):
-    """The frozen components: stacked snapshot params (leading axis K) and how to run them."""
-
-    params: Any  # pytree, leading axis K; None when K = 0
-    indices: tuple  # positions in the bank
-    episodes: tuple  # training episodes of each chosen snapshot
-    obs_low: np.ndarray  # the bank's observation normaliser
-    obs_high: np.ndarray
-    init_scale: float  # the snapshots' Gaussian-head constants (bank config)
-    min_scale: float
-    bank_path: Optional[str]
-
-    @property
-    def num(self) -> int:
-        return len(self.indices)
-
-
-def resolve_bank_path(path: str) -> str:
-    """A selmo run directory -> its bank/; a manifest.json -> its folder; else `path` itself."""
-    if os.path.isfile(path):
-        return os.path.dirname(os.path.abspath(path))
-    if os.path.isdir(os.path.join(path, "bank")):
-        return os.path.join(path, "bank")
-    return path
-
-
-def phase_interval(args: Args) -> tuple[int, int]:
-    return tuple(getattr(args, args.phase))
-
-
-def select_snapshots(episodes: np.ndarray, interval: tuple[int, int], k: int, seed: int,
-                     allow_partial: bool = False) -> np.ndarray:
-    """K distinct bank positions with lo <= episode < hi, drawn uniformly (seeded), sorted.
-
-    Refuses (ValueError) a bank that ends before the interval does (unless `allow_partial`: then
-    its snapshots inside the interval are used) and an interval holding fewer than K snapshots.
-    """
-    episodes = np.asarray(episodes)
-    lo, hi = interval
-    last = int(episodes.max()) if episodes.size else -1
-    if last < lo or (last < hi - 1 and not allow_partial):
-        raise ValueError(f"snapshot bank too short for the interval [{lo}, {hi}) episodes: its last snapshot is "
-                         f"at episode {last}; train SelMo longer, pick another --phase, or pass "
-                         f"--allow-partial-interval")
-    inside = np.flatnonzero((episodes >= lo) & (episodes < hi))
-    if inside.size < k:
-        raise ValueError(f"snapshot bank has {inside.size} snapshots in [{lo}, {hi}) episodes, "
-                         f"--num-skills {k} needs at least {k}")
-    rng = np.random.default_rng(seed)
-    return np.sort(rng.choice(inside, size=k, replace=False))
-
-
-def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
-    """The K frozen snapshots of `args` (none for --phase none); one-line errors for a missing,
-    damaged, wrong-env or wrong-shape bank and a too-short interval."""
-    if args.phase == "none":
-        return Skills(None, (), (), np.zeros(0, np.float32), np.zeros(0, np.float32), 0.7, 1e-6, None)
-    if not args.bank:
-        raise ValueError(f"--phase {args.phase} needs --bank (a selmo_mjx.py run directory or bank); "
-                         "use --phase none for the no-skill baseline")
-    path = resolve_bank_path(args.bank)
-    bank = common.load_bank(path, expected_env=args.env)  # BankError (a ValueError) says why
-    if len(bank) == 0 or bank.params is None:
-        raise ValueError(f"snapshot bank {path} is empty")
-    p = bank.params["params"]
-    try:
-        out_dim = int(p["mean"]["kernel"].shape[-1])
-        in_dim = int(p["hidden_0"]["kernel"].shape[-2])
-    except (KeyError, TypeError, IndexError):
-        raise ValueError(f"snapshot bank {path} is damaged (its parameters are not a selmo_mjx Policy)") from None
-    if out_dim != act_size or in_dim != obs_size:
-        raise ValueError(f"snapshot bank {path} holds policies for obs {in_dim} / actions {out_dim}, "
-                         f"env {args.env!r} has obs {obs_size} / actions {act_size}")
-    seed = args.seed if args.skill_seed is None else args.skill_seed
-    idx = select_snapshots(bank.episodes, phase_interval(args), args.num_skills, seed, args.allow_partial_interval)
-    params = jax.tree.map(lambda x: np.asarray(x)[idx], bank.params)
-    cfg = bank.config or {}
-    return Skills(params, tuple(int(i) for i in idx), tuple(int(bank.episodes[i]) for i in idx),
-                  np.asarray(bank.obs_low, np.float32), np.asarray(bank.obs_high, np.float32),
-                  float(cfg.get("policy_init_scale", 0.7)), float(cfg.get("policy_min_scale", 1e-6)), path)
 
 
 # =============================================================================================
@@ -480,7 +354,9 @@ def mixture(nets: Nets, params, frozen, obs):
 
 
 def deterministic_action(logits, means, stds, how: str):
-    """The evaluation action of a mixture (see Args.eval_policy), clipped to [-1, 1]."""
+    """The evaluation action of a mixture, clipped to [-1, 1]: the mean of the component the high
+    level rates most likely (argmax_component: a skill's mean stays a skill's action), or the
+    mixture mean sum_c w_c mu_c (mixture_mean: blends skills into actions none of them takes)."""
     if how == "mixture_mean":
         a = jnp.sum(jax.nn.softmax(logits, -1)[..., None] * means, axis=-2)
     else:
@@ -490,7 +366,7 @@ def deterministic_action(logits, means, stds, how: str):
 
 
 # =============================================================================================
-# Losses
+# Losses: Gaussian math, Retrace, MPO (a copy of selmo_mjx.py's; tests/test_mpo_copies.py), the RHPO M-step
 # =============================================================================================
 def gaussian_log_prob(x, mean, std):
     """Log density of a diagonal Gaussian: the per-dimension terms summed over the last axis."""
@@ -586,6 +462,15 @@ def init_duals(args: Args, act_size: int) -> Duals:
 def rhpo_policy_loss(duals: Duals, online_logits, target_logits, o_mean, o_std, t_mean, t_std,
                      skill_means, skill_stds, actions, q_values, args: Args):
     """RHPO M-step + duals on S states.
+
+    The categorical's bound epsilon_categorical (1e-4) is small on purpose: before the critic is
+    informative the E-step weights are noise, and a categorical that moves fast collapses onto
+    whichever component the noise favoured; a component whose weight is ~0 is never sampled in the
+    E-step again and cannot win weight back. The bound is relative to the target policy (copied
+    every 100 learner steps), so one period moves w by a Fisher-Rao length of about sqrt(2 * 1e-4)
+    = 0.014, while uniform-over-6 to one-hot is 2 arccos(6^-1/2) = 2.3 long: >= ~160 periods = 16K
+    learner steps = ~1.6M env steps at 1024 envs (8% of the default run). (A choice; the SelMo
+    paper gives no RHPO bounds.)
 
     logits [S, C]; o_*/t_* the trainable component online/target [S, D]; skill_* the frozen
     components [S, K, D] or None; actions from the target mixture [N, S, D]; q_values [N, S].
@@ -703,6 +588,12 @@ class TrainState(NamedTuple):
     replay: Replay
     learner_steps: jax.Array
     key: jax.Array
+
+
+def learner_steps(args: Args) -> int:
+    """Learner steps per iteration K = round(num_envs * samples_per_insert / batch_size): each of the
+    num_envs trajectories an iteration inserts is drawn ~samples_per_insert times, up to its cap."""
+    return max(1, round(args.num_envs * args.samples_per_insert / args.batch_size))
 
 
 def _optimizers(args: Args):
@@ -920,6 +811,110 @@ def _build(args: Args, spec: Spec):
                 iteration=jax.jit(iteration, donate_argnums=0), eval_policy=eval_policy)
 
 
+# =============================================================================================
+# Skills: K frozen snapshots from a SelMo bank
+# =============================================================================================
+class Skills(NamedTuple):
+    """The frozen components: stacked snapshot params (leading axis K) and how to run them."""
+
+    params: Any  # pytree, leading axis K; None when K = 0
+    indices: tuple  # positions in the bank
+    episodes: tuple  # training episodes of each chosen snapshot
+    obs_low: np.ndarray  # the bank's observation normaliser
+    obs_high: np.ndarray
+    init_scale: float  # the snapshots' Gaussian-head constants (bank config)
+    min_scale: float
+    bank_path: Optional[str]
+
+    @property
+    def num(self) -> int:
+        return len(self.indices)
+
+
+def resolve_bank_path(path: str) -> str:
+    """A selmo run directory -> its bank/; a manifest.json -> its folder; else `path` itself."""
+    if os.path.isfile(path):
+        return os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(os.path.join(path, "bank")):
+        return os.path.join(path, "bank")
+    return path
+
+
+def phase_interval(args: Args) -> tuple[int, int]:
+    return tuple(getattr(args, args.phase))
+
+
+def select_snapshots(episodes: np.ndarray, interval: tuple[int, int], k: int, seed: int,
+                     allow_partial: bool = False) -> np.ndarray:
+    """K distinct bank positions with lo <= episode < hi, drawn uniformly (seeded), sorted.
+
+    Refuses (ValueError) a bank that ends before the interval does (unless `allow_partial`: then
+    its snapshots inside the interval are used) and an interval holding fewer than K snapshots.
+    """
+    episodes = np.asarray(episodes)
+    lo, hi = interval
+    last = int(episodes.max()) if episodes.size else -1
+    if last < lo or (last < hi - 1 and not allow_partial):
+        raise ValueError(f"snapshot bank too short for the interval [{lo}, {hi}) episodes: its last snapshot is "
+                         f"at episode {last}; train SelMo longer, pick another --phase, or pass "
+                         f"--allow-partial-interval")
+    inside = np.flatnonzero((episodes >= lo) & (episodes < hi))
+    if inside.size < k:
+        raise ValueError(f"snapshot bank has {inside.size} snapshots in [{lo}, {hi}) episodes, "
+                         f"--num-skills {k} needs at least {k}")
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(inside, size=k, replace=False))
+
+
+def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
+    """The K frozen snapshots of `args` (none for --phase none); one-line errors for a missing,
+    damaged, wrong-env or wrong-shape bank and a too-short interval."""
+    if args.phase == "none":
+        return Skills(None, (), (), np.zeros(0, np.float32), np.zeros(0, np.float32), 0.7, 1e-6, None)
+    if not args.bank:
+        raise ValueError(f"--phase {args.phase} needs --bank (a selmo_mjx.py run directory or bank); "
+                         "use --phase none for the no-skill baseline")
+    path = resolve_bank_path(args.bank)
+    bank = common.load_bank(path, expected_env=args.env)  # BankError (a ValueError) says why
+    if len(bank) == 0 or bank.params is None:
+        raise ValueError(f"snapshot bank {path} is empty")
+    p = bank.params["params"]
+    try:
+        out_dim = int(p["mean"]["kernel"].shape[-1])
+        in_dim = int(p["hidden_0"]["kernel"].shape[-2])
+    except (KeyError, TypeError, IndexError):
+        raise ValueError(f"snapshot bank {path} is damaged (its parameters are not a selmo_mjx Policy)") from None
+    if out_dim != act_size or in_dim != obs_size:
+        raise ValueError(f"snapshot bank {path} holds policies for obs {in_dim} / actions {out_dim}, "
+                         f"env {args.env!r} has obs {obs_size} / actions {act_size}")
+    seed = args.seed if args.skill_seed is None else args.skill_seed
+    idx = select_snapshots(bank.episodes, phase_interval(args), args.num_skills, seed, args.allow_partial_interval)
+    params = jax.tree.map(lambda x: np.asarray(x)[idx], bank.params)
+    cfg = bank.config or {}
+    return Skills(params, tuple(int(i) for i in idx), tuple(int(bank.episodes[i]) for i in idx),
+                  np.asarray(bank.obs_low, np.float32), np.asarray(bank.obs_high, np.float32),
+                  float(cfg.get("policy_init_scale", 0.7)), float(cfg.get("policy_min_scale", 1e-6)), path)
+
+
+# =============================================================================================
+# Training loop
+# =============================================================================================
+def validate_args(args: Args) -> None:
+    """One-line ValueError for settings that cannot run."""
+    common.check_flags(args, positive=[
+        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "max_samples_per_traj",
+        "num_action_samples", "target_update_period", "eval_every", "eval_rollouts", "samples_per_insert", "policy_lr",
+        "critic_lr", "dual_lr", "epsilon", "epsilon_mean", "epsilon_stddev", "epsilon_categorical", "policy_init_scale"],
+        non_negative=["checkpoint_every", "checkpoint_every_s"], unit_interval=["discount", "retrace_lambda"])
+    common.check_seeds_and_replay(args)
+    if args.phase != "none" and args.num_skills <= 0:
+        raise ValueError(f"--num-skills must be positive with --phase {args.phase}, got {args.num_skills}")
+    for phase in ("early", "mid", "late"):
+        lo, hi = getattr(args, phase)
+        if not 0 <= lo < hi:
+            raise ValueError(f"--{phase} interval must satisfy 0 <= lo < hi, got ({lo}, {hi})")
+
+
 def make_env(args: Args):
     overrides = {} if args.episode_length is None else {"episode_length": args.episode_length}
     return envs.make(args.env, **overrides)
@@ -937,9 +932,6 @@ def make_spec(args: Args, env, skills: Skills) -> Spec:
                 int(env.episode_length))
 
 
-# =============================================================================================
-# Training loop
-# =============================================================================================
 def _resume_args(cli: Args) -> Args:
     path = os.path.join(cli.resume, "config.json")
     if not os.path.exists(path):
@@ -1055,15 +1047,8 @@ def train(args: Args, progress: bool = True) -> str:
         host["eval_key"] = np.asarray(key).tolist()
         res = common.evaluate_policies(fns["env"], fns["eval_policy"], {"params": ts.params, "frozen": ts.frozen},
                                        k_eval, args.eval_rollouts)
-        for i, (run_dir, w) in enumerate(zip(run_dirs, writers)):
-            row = dict(env_steps=host["env_steps"], episodes=host["episodes"][i],
-                       eval_return_mean=float(res[f"{args.task}_mean"][i]),
-                       eval_return_std=float(res[f"{args.task}_std"][i]), wall_time=round(host["wall_time"], 3))
-            host["rows"][i].append(row)
-            common.write_learning_curve_csv(os.path.join(run_dir, common.LEARNING_CURVE_CSV), host["rows"][i])
-            for t in fns["env"].task_names:
-                w.add_scalar(f"eval/{t}_return_mean", float(res[f"{t}_mean"][i]), host["env_steps"])
-            w.add_scalar(f"eval/{args.task}_return_std", row["eval_return_std"], host["env_steps"])
+        common.log_learning_curves(run_dirs, writers, host["rows"], res, args.task, fns["env"].task_names,
+                                   host["env_steps"], host["episodes"], host["wall_time"])
         return float(np.mean(res[f"{args.task}_mean"]))
 
     last_save = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s

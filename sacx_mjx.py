@@ -69,6 +69,9 @@ import common
 import envs
 
 
+# ===============================================================================================
+# Config
+# ===============================================================================================
 @dataclasses.dataclass(frozen=True)
 class Args:
     # -- experiment ------------------------------------------------------------------------------
@@ -77,11 +80,7 @@ class Args:
     seed: int = 1
     """Seed of every random draw (networks, envs, scheduler, sampling)."""
     num_seeds: int = 1
-    """Train seeds seed, seed+1, ..., seed+num_seeds-1 side by side in this one process (paper
-    Fig 5: 5 seeds). Each seed has its own networks, scheduler, replay and envs and its own run
-    directory, written as a single-seed run would be (its checkpoint resumes as one); the learners
-    are batched with jax.vmap and all seeds' envs step as one batch. Evaluation rollouts of all
-    seeds start from the first seed's evaluation key (common random starts)."""
+    """Train seeds seed .. seed+num_seeds-1 side by side in one process, one run directory each (README, "seeds")."""
     run_root: str = "runs"
     """Parent of the run directories runs/{env}__{exp_name}__{seed}__{int(time)}."""
     track: bool = False
@@ -91,8 +90,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """W&B entity (team)."""
     resume: Optional[str] = None
-    """A run directory to continue exactly from its checkpoint; its saved config is used, except
-    total_env_steps, checkpoint_every_s, track and resume, which come from this command line."""
+    """Run directory to continue exactly; its config is used, except total_env_steps, checkpoint_every_s and track."""
     # -- environment and intentions --------------------------------------------------------------
     env: str = "jaco"
     """Env name for envs.make."""
@@ -110,9 +108,7 @@ class Args:
     schedule: Literal["sacu", "sacq"] = "sacu"
     """SAC-U: uniform random intention; SAC-Q: Boltzmann over the learned main-task return table."""
     schedule_period: int = 100
-    """Steps between scheduling decisions, counted from the episode start. SAC-X switched every
-    150 steps at 20 Hz (7.5 s); 100 (5 s) gives JACO's 400-step episode four whole slots and makes
-    every 50-step segment the work of one intention."""
+    """Steps between scheduling decisions from the episode start (SAC-X: 150 at 20 Hz; see `schedule_choose`)."""
     sacq_temperature: float = 1.0
     """SAC-Q Boltzmann temperature, in units of summed main-task reward."""
     sacq_epsilon: float = 0.1
@@ -127,8 +123,7 @@ class Args:
     batch_size: int = 64
     """Trajectories per learner step."""
     samples_per_insert: float = 32.0
-    """Average times each trajectory is sampled: K = round(this * num_envs / batch_size) learner
-    steps per iteration (num_envs new trajectories), unless learner_steps is set."""
+    """Each inserted trajectory is drawn about this many times (`learner_steps_per_iteration`)."""
     learner_steps: int = 0
     """K learner steps per iteration; 0 derives it from samples_per_insert."""
     learning_starts: int = 1000
@@ -183,21 +178,18 @@ class Args:
     """Smallest policy stddev."""
     # -- evaluation, logging, checkpoints --------------------------------------------------------
     eval_every: int = 200_000
-    """Env steps between evaluations of the main-task policy (also after the first and last
-    iteration)."""
+    """Env steps between evaluations of the main-task policy (also after the first and last iteration)."""
     eval_episodes: int = 20
     """Rollouts per evaluation, policy mean, full episodes."""
     checkpoint_every: int = 100
     """Iterations between checkpoints (full state incl. replay; 0: only at the end)."""
     checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
-    """Also checkpoint after the first iteration that ends this many seconds after the last
-    checkpoint (or the start), so that a crash loses minutes on a slow machine too; 0: by
-    iterations only."""
+    """Also checkpoint once this many seconds have passed since the last one (0: by iterations only)."""
 
 
-# ================================================================================================
+# ===============================================================================================
 # Networks
-# ================================================================================================
+# ===============================================================================================
 class MultiDense(nn.Module):
     """One dense layer per intention: (..., heads, in) -> (..., heads, out)."""
 
@@ -253,9 +245,6 @@ class Critic(nn.Module):
         return MultiDense(self.heads, 1)(x)[..., 0]
 
 
-# ================================================================================================
-# Setup: dims, networks, learner state, replay
-# ================================================================================================
 @dataclasses.dataclass(frozen=True)
 class Spec:
     obs_dim: int
@@ -274,67 +263,6 @@ def make_networks(args: Args, spec: Spec):
     return policy, critic
 
 
-def make_optimizers(args: Args):
-    policy_opt = optax.chain(optax.clip_by_global_norm(args.grad_clip), optax.adam(args.policy_lr))
-    critic_opt = optax.chain(optax.clip_by_global_norm(args.grad_clip), optax.adam(args.critic_lr))
-    dual_opt = optax.adam(args.dual_lr)
-    return policy_opt, critic_opt, dual_opt
-
-
-def init_learner(key, args: Args, spec: Spec):
-    policy, critic = make_networks(args, spec)
-    policy_opt, critic_opt, dual_opt = make_optimizers(args)
-    k_pi, k_q = jax.random.split(key)
-    obs = jnp.zeros((1, spec.obs_dim))
-    act = jnp.zeros((1, spec.num_intentions, spec.action_dim))
-    policy_params = policy.init(k_pi, obs)
-    critic_params = critic.init(k_q, obs, act)
-    duals = jax.tree.map(  # one set per intention: leading axis I
-        lambda x: jnp.tile(x, (spec.num_intentions, 1)), init_duals(args, spec.action_dim)
-    )
-    return {
-        "policy": policy_params,
-        "critic": critic_params,
-        "target_policy": policy_params,
-        "target_critic": critic_params,
-        "duals": duals,
-        "opt_policy": policy_opt.init(policy_params),
-        "opt_critic": critic_opt.init(critic_params),
-        "opt_duals": dual_opt.init(duals),
-        "steps": jnp.zeros((), jnp.int32),
-    }
-
-
-def init_replay(args: Args, spec: Spec):
-    c, t = args.replay_size, args.traj_len
-    z = lambda *shape, dtype=jnp.float32: jnp.zeros((c, t) + shape, dtype)  # noqa: E731
-    data = {
-        "obs": z(spec.obs_dim),
-        "next_obs": z(spec.obs_dim),  # true next obs (obs_before_reset), differs from obs[t+1] at episode ends
-        "action": z(spec.action_dim),
-        "reward": z(spec.num_intentions),
-        "terminal": z(),
-        "done": z(),
-        "logp_mu": z(),
-        "intention": z(dtype=jnp.int32),
-    }
-    return {"data": data, "pos": jnp.zeros((), jnp.int32), "size": jnp.zeros((), jnp.int32)}
-
-
-def replay_insert(replay, segments):
-    """FIFO insert of segments (N, T, ...)."""
-    n = jax.tree.leaves(segments)[0].shape[0]
-    capacity = jax.tree.leaves(replay["data"])[0].shape[0]
-    idx = (replay["pos"] + jnp.arange(n)) % capacity
-    data = jax.tree.map(lambda buf, x: buf.at[idx].set(x), replay["data"], segments)
-    return {"data": data, "pos": (replay["pos"] + n) % capacity, "size": jnp.minimum(replay["size"] + n, capacity)}
-
-
-def replay_sample(replay, key, batch_size):
-    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(replay["size"], 1))
-    return jax.tree.map(lambda buf: buf[idx], replay["data"])
-
-
 def normaliser(obs_bounds):
     low, high = (jnp.asarray(b, jnp.float32) for b in obs_bounds)
 
@@ -344,9 +272,9 @@ def normaliser(obs_bounds):
     return normalise
 
 
-# ================================================================================================
-# Losses: Gaussian math, Retrace, decoupled MPO (the same formulas as selmo_mjx.py's; tests/test_mpo_copies.py)
-# ================================================================================================
+# ===============================================================================================
+# Losses: Gaussian math, Retrace, decoupled MPO (a copy of selmo_mjx.py's; tests/test_mpo_copies.py)
+# ===============================================================================================
 def gaussian_log_prob(x, mean, std):
     """Log density of a diagonal Gaussian: the per-dimension terms summed over the last axis."""
     return jnp.sum(-0.5 * jnp.square((x - mean) / std) - jnp.log(std) - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
@@ -358,20 +286,8 @@ def gaussian_kl(mean_p, std_p, mean_q, std_q):
 
 
 def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount):
-    """Retrace Q targets of one trajectory (all inputs [T]), computed backwards.
-
-    G_{T-1} = r + g (1 - term) V(s'_{T-1})
-    G_t     = r_t + g (1 - term_t) [V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1}))]
-
-    `v_next[t]` = E_pi Q_target(s'_t, .) at the TRUE next observation; `q_taken[t]` = Q_target(s_t,
-    a_t); `c[t]` = lambda min(1, pi/mu) at step t; `episode_end[t]` = the episode ended at step t
-    (termination or truncation): s_{t+1} then belongs to a new episode, so the trace is cut there.
-    Terminal steps never bootstrap; truncated ones bootstrap from V(s'_t).
-
-    The recursion is affine, G_t = a_t + b_t G_{t+1} (G_T = 0), so it runs as a parallel scan over
-    the composed maps in log2(T) rounds: a sequential lax.scan cost T rounds of tiny kernels, most
-    of the critic step's launches on a GPU (profile in BENCHMARKS.md).
-    """
+    """Retrace Q targets of one trajectory (all inputs [T]), as a parallel scan (see selmo_mjx.py):
+    G_t = r_t + g (1 - term_t) [V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1}))]."""
     shift = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])  # noqa: E731  (x_{t+1}, 0 at T)
     keep = discount * (1.0 - terminal)
     b = keep * (1.0 - episode_end) * shift(c)
@@ -485,9 +401,134 @@ def clip_duals(duals: Duals) -> Duals:
     return jax.tree.map(lambda x: jnp.maximum(x, _MIN_LOG_DUAL), duals)
 
 
-# ================================================================================================
-# Learner
-# ================================================================================================
+# ===============================================================================================
+# Replay: FIFO of T-step segments, sampled uniformly
+# ===============================================================================================
+def init_replay(args: Args, spec: Spec):
+    c, t = args.replay_size, args.traj_len
+    z = lambda *shape, dtype=jnp.float32: jnp.zeros((c, t) + shape, dtype)  # noqa: E731
+    data = {
+        "obs": z(spec.obs_dim),
+        "next_obs": z(spec.obs_dim),  # true next obs (obs_before_reset), differs from obs[t+1] at episode ends
+        "action": z(spec.action_dim),
+        "reward": z(spec.num_intentions),
+        "terminal": z(),
+        "done": z(),
+        "logp_mu": z(),
+        "intention": z(dtype=jnp.int32),
+    }
+    return {"data": data, "pos": jnp.zeros((), jnp.int32), "size": jnp.zeros((), jnp.int32)}
+
+
+def replay_insert(replay, segments):
+    """FIFO insert of segments (N, T, ...)."""
+    n = jax.tree.leaves(segments)[0].shape[0]
+    capacity = jax.tree.leaves(replay["data"])[0].shape[0]
+    idx = (replay["pos"] + jnp.arange(n)) % capacity
+    data = jax.tree.map(lambda buf, x: buf.at[idx].set(x), replay["data"], segments)
+    return {"data": data, "pos": (replay["pos"] + n) % capacity, "size": jnp.minimum(replay["size"] + n, capacity)}
+
+
+def replay_sample(replay, key, batch_size):
+    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(replay["size"], 1))
+    return jax.tree.map(lambda buf: buf[idx], replay["data"])
+
+
+# ===============================================================================================
+# Scheduler (per actor)
+# ===============================================================================================
+def init_scheduler(args: Args, spec: Spec, num_envs: int):
+    slots = num_slots(args, spec)
+    return {
+        "intention": jnp.zeros((num_envs,), jnp.int32),
+        "ep_step": jnp.zeros((num_envs,), jnp.int32),
+        "choices": jnp.zeros((num_envs, slots), jnp.int32),  # intention chosen in each slot of the episode
+        "slot_return": jnp.zeros((num_envs, slots)),  # main-task reward collected in each slot
+        "q_table": jnp.zeros((slots, spec.num_intentions)),  # SAC-Q: main-task return-to-go per (slot, intention)
+    }
+
+
+def num_slots(args: Args, spec: Spec) -> int:
+    return -(-spec.episode_length // args.schedule_period)
+
+
+def schedule_choose(sched, key, args: Args, num_intentions: int):
+    """Before acting: actors at a period boundary of their episode draw a new intention. SAC-X
+    switched every 150 steps at 20 Hz (7.5 s); the default 100 (5 s) gives JACO's 400-step episode
+    four whole slots and makes every 50-step segment the work of one intention."""
+    slots = sched["choices"].shape[1]
+    slot = jnp.minimum(sched["ep_step"] // args.schedule_period, slots - 1)
+    boundary = sched["ep_step"] % args.schedule_period == 0
+    k_u, k_b, k_e = jax.random.split(key, 3)
+    n = slot.shape[0]
+    uniform = jax.random.randint(k_u, (n,), 0, num_intentions)
+    if args.schedule == "sacq":
+        logits = sched["q_table"][slot] / args.sacq_temperature  # (n, I)
+        boltzmann = jax.random.categorical(k_b, logits)
+        explore = jax.random.uniform(k_e, (n,)) < args.sacq_epsilon
+        choice = jnp.where(explore, uniform, boltzmann)
+    else:
+        choice = uniform
+    intention = jnp.where(boundary, choice, sched["intention"])
+    choices = sched["choices"].at[jnp.arange(n), slot].set(intention)
+    return {**sched, "intention": intention, "choices": choices}, slot
+
+
+def schedule_observe(sched, slot, main_reward, done, args: Args):
+    """After the step: book the main-task reward; at episode ends update the SAC-Q table (the
+    return-to-go from each visited slot, credited to the intention chosen there) and restart."""
+    n, slots = sched["choices"].shape
+    slot_return = sched["slot_return"].at[jnp.arange(n), slot].add(main_reward)
+    return_to_go = jnp.flip(jnp.cumsum(jnp.flip(slot_return, 1), 1), 1)  # (n, slots)
+    visited = (jnp.arange(slots)[None, :] <= slot[:, None]) & (done[:, None] > 0)
+    onehot = jax.nn.one_hot(sched["choices"], sched["q_table"].shape[1]) * visited[..., None]  # (n, slots, I)
+    counts = jnp.sum(onehot, axis=0)
+    sums = jnp.sum(onehot * return_to_go[..., None], axis=0)
+    q = sched["q_table"]
+    q_table = jnp.where(counts > 0, q + args.sacq_lr * (sums / jnp.maximum(counts, 1.0) - q), q)
+    ended = done > 0
+    return {
+        **sched,
+        "ep_step": jnp.where(ended, 0, sched["ep_step"] + 1),
+        "slot_return": jnp.where(ended[:, None], 0.0, slot_return),
+        "q_table": q_table,
+    }
+
+
+# ===============================================================================================
+# Learner and the jitted iteration
+# ===============================================================================================
+def make_optimizers(args: Args):
+    policy_opt = optax.chain(optax.clip_by_global_norm(args.grad_clip), optax.adam(args.policy_lr))
+    critic_opt = optax.chain(optax.clip_by_global_norm(args.grad_clip), optax.adam(args.critic_lr))
+    dual_opt = optax.adam(args.dual_lr)
+    return policy_opt, critic_opt, dual_opt
+
+
+def init_learner(key, args: Args, spec: Spec):
+    policy, critic = make_networks(args, spec)
+    policy_opt, critic_opt, dual_opt = make_optimizers(args)
+    k_pi, k_q = jax.random.split(key)
+    obs = jnp.zeros((1, spec.obs_dim))
+    act = jnp.zeros((1, spec.num_intentions, spec.action_dim))
+    policy_params = policy.init(k_pi, obs)
+    critic_params = critic.init(k_q, obs, act)
+    duals = jax.tree.map(  # one set per intention: leading axis I
+        lambda x: jnp.tile(x, (spec.num_intentions, 1)), init_duals(args, spec.action_dim)
+    )
+    return {
+        "policy": policy_params,
+        "critic": critic_params,
+        "target_policy": policy_params,
+        "target_critic": critic_params,
+        "duals": duals,
+        "opt_policy": policy_opt.init(policy_params),
+        "opt_critic": critic_opt.init(critic_params),
+        "opt_duals": dual_opt.init(duals),
+        "steps": jnp.zeros((), jnp.int32),
+    }
+
+
 def bootstrap_states(obs, next_obs, done):
     """(B, T+1, D) states x with x_{t+1} = s'_t, the TRUE next state of step t, and x_0 = s_0.
 
@@ -583,97 +624,9 @@ def make_learner_update(args: Args, spec: Spec, normalise):
     return update
 
 
-# ================================================================================================
-# Scheduler (per actor)
-# ================================================================================================
-def init_scheduler(args: Args, spec: Spec, num_envs: int):
-    slots = num_slots(args, spec)
-    return {
-        "intention": jnp.zeros((num_envs,), jnp.int32),
-        "ep_step": jnp.zeros((num_envs,), jnp.int32),
-        "choices": jnp.zeros((num_envs, slots), jnp.int32),  # intention chosen in each slot of the episode
-        "slot_return": jnp.zeros((num_envs, slots)),  # main-task reward collected in each slot
-        "q_table": jnp.zeros((slots, spec.num_intentions)),  # SAC-Q: main-task return-to-go per (slot, intention)
-    }
-
-
-def num_slots(args: Args, spec: Spec) -> int:
-    return -(-spec.episode_length // args.schedule_period)
-
-
-def schedule_choose(sched, key, args: Args, num_intentions: int):
-    """Before acting: actors at a period boundary of their episode draw a new intention."""
-    slots = sched["choices"].shape[1]
-    slot = jnp.minimum(sched["ep_step"] // args.schedule_period, slots - 1)
-    boundary = sched["ep_step"] % args.schedule_period == 0
-    k_u, k_b, k_e = jax.random.split(key, 3)
-    n = slot.shape[0]
-    uniform = jax.random.randint(k_u, (n,), 0, num_intentions)
-    if args.schedule == "sacq":
-        logits = sched["q_table"][slot] / args.sacq_temperature  # (n, I)
-        boltzmann = jax.random.categorical(k_b, logits)
-        explore = jax.random.uniform(k_e, (n,)) < args.sacq_epsilon
-        choice = jnp.where(explore, uniform, boltzmann)
-    else:
-        choice = uniform
-    intention = jnp.where(boundary, choice, sched["intention"])
-    choices = sched["choices"].at[jnp.arange(n), slot].set(intention)
-    return {**sched, "intention": intention, "choices": choices}, slot
-
-
-def schedule_observe(sched, slot, main_reward, done, args: Args):
-    """After the step: book the main-task reward; at episode ends update the SAC-Q table (the
-    return-to-go from each visited slot, credited to the intention chosen there) and restart."""
-    n, slots = sched["choices"].shape
-    slot_return = sched["slot_return"].at[jnp.arange(n), slot].add(main_reward)
-    return_to_go = jnp.flip(jnp.cumsum(jnp.flip(slot_return, 1), 1), 1)  # (n, slots)
-    visited = (jnp.arange(slots)[None, :] <= slot[:, None]) & (done[:, None] > 0)
-    onehot = jax.nn.one_hot(sched["choices"], sched["q_table"].shape[1]) * visited[..., None]  # (n, slots, I)
-    counts = jnp.sum(onehot, axis=0)
-    sums = jnp.sum(onehot * return_to_go[..., None], axis=0)
-    q = sched["q_table"]
-    q_table = jnp.where(counts > 0, q + args.sacq_lr * (sums / jnp.maximum(counts, 1.0) - q), q)
-    ended = done > 0
-    return {
-        **sched,
-        "ep_step": jnp.where(ended, 0, sched["ep_step"] + 1),
-        "slot_return": jnp.where(ended[:, None], 0.0, slot_return),
-        "q_table": q_table,
-    }
-
-
-# ================================================================================================
-# Environment, collection, evaluation, the jitted iteration
-# ================================================================================================
-def make_env(args: Args):
-    overrides = {"episode_length": args.episode_length} if args.episode_length else {}
-    return envs.make(args.env, **overrides)
-
-
-def make_spec(args: Args, env) -> Spec:
-    intentions = (args.task,) + tuple(args.aux)
-    missing = [t for t in intentions if t not in env.task_names]
-    if missing:
-        raise ValueError(f"unknown task(s) {missing} for env {args.env!r}; its tasks: {env.task_names}")
-    if len(set(intentions)) != len(intentions):
-        raise ValueError(f"intentions must be distinct, got {intentions}")
-    return Spec(env.observation_size, env.action_size, intentions, env.episode_length)
-
-
-def validate_args(args: Args) -> None:
-    """One-line ValueError for settings that cannot run (before anything is built or written)."""
-    common.check_flags(args, positive=[
-        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "schedule_period",
-        "samples_per_insert", "target_update_period", "num_action_samples", "epsilon", "epsilon_mean",
-        "epsilon_stddev", "policy_lr", "critic_lr", "dual_lr", "sacq_lr", "sacq_temperature", "init_scale",
-        "eval_every", "eval_episodes"],
-        non_negative=["episode_length", "learner_steps", "learning_starts", "checkpoint_every", "checkpoint_every_s",
-                      "min_scale"],
-        unit_interval=["discount", "retrace_lambda", "sacq_epsilon"])
-    common.check_seeds_and_replay(args)
-
-
 def learner_steps_per_iteration(args: Args) -> int:
+    """K = round(samples_per_insert * num_envs / batch_size) (num_envs new trajectories per iteration),
+    unless --learner-steps sets it."""
     if args.learner_steps > 0:
         return args.learner_steps
     return max(1, round(args.samples_per_insert * args.num_envs / args.batch_size))
@@ -818,9 +771,37 @@ def graph_key(args: Args) -> Args:
     )
 
 
-# ================================================================================================
+# ===============================================================================================
 # Training loop
-# ================================================================================================
+# ===============================================================================================
+def validate_args(args: Args) -> None:
+    """One-line ValueError for settings that cannot run (before anything is built or written)."""
+    common.check_flags(args, positive=[
+        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "schedule_period",
+        "samples_per_insert", "target_update_period", "num_action_samples", "epsilon", "epsilon_mean",
+        "epsilon_stddev", "policy_lr", "critic_lr", "dual_lr", "sacq_lr", "sacq_temperature", "init_scale",
+        "eval_every", "eval_episodes"],
+        non_negative=["episode_length", "learner_steps", "learning_starts", "checkpoint_every", "checkpoint_every_s",
+                      "min_scale"],
+        unit_interval=["discount", "retrace_lambda", "sacq_epsilon"])
+    common.check_seeds_and_replay(args)
+
+
+def make_env(args: Args):
+    overrides = {"episode_length": args.episode_length} if args.episode_length else {}
+    return envs.make(args.env, **overrides)
+
+
+def make_spec(args: Args, env) -> Spec:
+    intentions = (args.task,) + tuple(args.aux)
+    missing = [t for t in intentions if t not in env.task_names]
+    if missing:
+        raise ValueError(f"unknown task(s) {missing} for env {args.env!r}; its tasks: {env.task_names}")
+    if len(set(intentions)) != len(intentions):
+        raise ValueError(f"intentions must be distinct, got {intentions}")
+    return Spec(env.observation_size, env.action_size, intentions, env.episode_length)
+
+
 def seed_state(state, i: int, num_envs: int):
     """Seed i of a several-seed state, shaped as a one-seed state (what its checkpoint holds)."""
     rest = jax.tree.map(lambda x: x[i:i + 1], {k: v for k, v in state.items() if k != "env"})
@@ -947,19 +928,8 @@ def train(args: Args) -> str:
             eval_key, k_e = jax.random.split(eval_key)
             res = common.evaluate_policies(fns["env"], fns["eval_policy"], state["learner"]["policy"], k_e,
                                            args.eval_episodes)
-            for i, (run_dir, w) in enumerate(zip(run_dirs, writers)):
-                row = {
-                    "env_steps": env_steps,
-                    "episodes": episodes[i],
-                    "eval_return_mean": float(res[f"{args.task}_mean"][i]),
-                    "eval_return_std": float(res[f"{args.task}_std"][i]),
-                    "wall_time": round(wall_offset + time.time() - start, 3),
-                }
-                for task in spec.intentions:
-                    w.add_scalar(f"eval/{task}_return_mean", float(res[f"{task}_mean"][i]), env_steps)
-                rows[i].append(row)
-                common.write_learning_curve_csv(os.path.join(run_dir, common.LEARNING_CURVE_CSV), rows[i])
-                w.add_scalar(f"eval/{args.task}_return_std", row["eval_return_std"], env_steps)
+            common.log_learning_curves(run_dirs, writers, rows, res, args.task, spec.intentions, env_steps, episodes,
+                                       wall_offset + time.time() - start)
             last_eval = env_steps
         if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_save[0], args.checkpoint_every_s) \
                 or it == total_iters:
