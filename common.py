@@ -595,7 +595,10 @@ def restore_checkpoint(run_dir: str, template: Any, script: str) -> tuple[Any, d
         raise CheckpointError(f"{where} is damaged (checksum mismatch); delete that folder to fall back to the previous one")
     if any(x.shape != a.shape or x.dtype != a.dtype for x, a in zip(stored, abstract.values())):
         raise CheckpointError(f"{where} does not match this config")
-    leaves = [out["state"][f"{i:05d}"] if x.size else x if isinstance(x, jax.Array) else jnp.zeros(x.shape, x.dtype)
+    # Zero-size leaves: the template's own, or new ones placed like the rest (all committed to a
+    # device, so that a jitted function called with the restored state does not compile anew).
+    leaves = [out["state"][f"{i:05d}"] if x.size else x if isinstance(x, jax.Array)
+              else jax.device_put(jnp.zeros(x.shape, x.dtype), getattr(x, "sharding", None) or default)
               for i, x in enumerate(t_leaves)]
     return jax.tree.unflatten(treedef, leaves), meta
 

@@ -852,7 +852,8 @@ def train(args: Args) -> str:
         wall_offset, rows, eval_key = meta["wall_time"], [meta["eval_rows"]], jnp.asarray(meta["eval_key"], jnp.uint32)
         last_eval = meta["last_eval"]
     else:
-        state = fns["init_state"](keys)
+        # Committed to the device like a restored state, so that a resumed run hits the same compiled code.
+        state = jax.device_put(fns["init_state"](keys), jax.devices()[0])
         it, env_steps, wall_offset, last_eval = 0, 0, 0.0, -1
         episodes, rows = [0] * args.num_seeds, [[] for _ in seed_args]
         eval_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 12345)
