@@ -35,14 +35,16 @@ Learning (off-policy, one FIFO replay of T-step trajectories, every trajectory s
            and per-dimension Gaussian KLs of the trainable component's mean and stddev (the frozen
            components' KLs are identically 0). With K = 0, L_cat vanishes and this is acme's MPO.
 
-Choices (also in `Args` docstrings): eps_cat = 1e-4 (see `epsilon_categorical`); evaluation runs the
-most likely component's mean (see `eval_policy`); trainable component at index 0.
+Choices: eps_cat = 1e-4 (why: `rhpo_policy_loss`); evaluation runs the most likely component's mean
+(`deterministic_action`); trainable component at index 0. The Gaussian math, Retrace and the MPO
+pieces are a copy of selmo_mjx.py's (tests/test_mpo_copies.py keeps them equal).
 
 One jitted `iteration`: T-step collection in all envs, FIFO insert, K learner steps in a lax.scan
 (K = num_envs * samples_per_insert / batch_size); state donated. With --num-seeds S the learners are
 vmapped over seeds and the S * num_envs envs step as one batch. TensorBoard always, W&B with --track,
 tqdm with env steps/s, updates/s and ETA, learning-curve CSV (common.LEARNING_CURVE_CSV) in the run
-directory, orbax checkpoints of the full state (replay, envs, RNG) that resume exactly.
+directory, checkpoints of the full state (replay, envs, RNG) that resume exactly (common.py's, as the
+snapshot bank it reads).
 """
 
 from __future__ import annotations
@@ -66,18 +68,6 @@ import numpy as np
 import optax
 
 import common
-import selmo_mjx  # snapshot bank format (load_bank), the snapshot policy network, shared math
-# The same formulas as SelMo's (one implementation, tested in tests/test_selmo.py).
-from selmo_mjx import (  # noqa: E402
-    clip_duals,
-    dual_value,
-    e_step_weights_and_temperature_loss,
-    gaussian_kl,
-    gaussian_log_prob,
-    kl_penalty_and_dual_loss,
-    normalize_obs,
-    retrace_targets,
-)
 
 
 # =============================================================================================
@@ -91,11 +81,7 @@ class Args:
     seed: int = 1
     """Seed of networks, env resets, sampling, and (unless --skill-seed) the snapshot draw."""
     num_seeds: int = 1
-    """Train seeds seed, seed+1, ..., seed+num_seeds-1 side by side in this one process (paper
-    Fig 5: 5 seeds). Each seed has its own skills, networks, replay and envs and its own run
-    directory, written as a single-seed run would be (its checkpoint resumes as one); the learners
-    are batched with jax.vmap and all seeds' envs step as one batch. Evaluation rollouts of all
-    seeds start from the first seed's evaluation key (common random starts)."""
+    """Train seeds seed .. seed+num_seeds-1 side by side in one process, one run directory each (README, "seeds")."""
     run_root: str = "runs"
     """Folder of the run directories runs/{env}__{exp_name}__{seed}__{int(time)}."""
     track: bool = False
@@ -105,14 +91,11 @@ class Args:
     wandb_entity: Optional[str] = None
     """W&B entity (team)."""
     resume: Optional[str] = None
-    """Run directory to continue exactly from its latest checkpoint. Its saved config is used;
-    only total_env_steps, checkpoint_every, checkpoint_every_s and track from this command line
-    override it."""
+    """Run directory to continue exactly; its config is used, overridden only by RUN_LENGTH_FLAGS."""
 
     # -- skills --
     bank: Optional[str] = None
-    """SelMo snapshot bank: a selmo_mjx.py run directory (uses its bank/), a bank folder, or the
-    bank's manifest.json. Not needed with --phase none."""
+    """SelMo snapshot bank: a selmo_mjx.py run directory, its bank/ folder or manifest.json (not with --phase none)."""
     phase: Literal["early", "mid", "late", "none"] = "mid"
     """Interval of the bank the K skills are drawn from; none = no skills (plain MPO baseline)."""
     early: tuple[int, int] = (0, 10_000)
@@ -150,8 +133,7 @@ class Args:
     max_samples_per_traj: int = 32
     """A trajectory is sampled at most this many times (paper: m_max = 32)."""
     samples_per_insert: float = 32.0
-    """Learner steps per iteration K = round(num_envs * this / batch_size): each trajectory is
-    drawn ~this many times, i.e. up to its cap."""
+    """Each inserted trajectory is drawn about this many times (`learner_steps`)."""
     learning_starts: int = 1000
     """Trajectories in the replay before the learner runs (never learn on a starved replay)."""
 
@@ -161,8 +143,7 @@ class Args:
     high_level_hidden: tuple[int, ...] = (256, 256)
     """Categorical high level's own MLP (elu) on the normalised observation."""
     critic_hidden: tuple[int, ...] = (512, 512, 256)
-    """Critic [tanh(input), 512, elu, 512, elu, 256, 1]; as in the paper, no nonlinearity between
-    the last two layers."""
+    """Critic [tanh(input), 512, elu, 512, elu, 256, 1] (no nonlinearity before the output, as in the paper)."""
     policy_init_scale: float = 0.7
     """Initial stddev of the trainable component (acme: 0.7)."""
     policy_min_scale: float = 1e-6
@@ -190,15 +171,7 @@ class Args:
     epsilon_stddev: float = 1e-6
     """KL bound on the trainable component's stddev, per action dimension (acme: 1e-6)."""
     epsilon_categorical: float = 1e-4
-    """KL bound on the categorical high level, KL(w_target(s) || w(s)) averaged over states. Small
-    on purpose: before the critic is informative the E-step weights are noise, and a categorical
-    that moves fast collapses onto whichever component the noise favoured; a component whose
-    weight is ~0 is never sampled in the E-step again and cannot win weight back. How slow it is:
-    the bound is relative to the target policy (copied every 100 learner steps), so one period
-    moves w by a Fisher-Rao length of about sqrt(2 * 1e-4) = 0.014, while uniform-over-6 to
-    one-hot is 2 arccos(6^-1/2) = 2.3 long: >= ~160 periods = 16K learner steps = ~32 iterations
-    = ~1.6M env steps at 1024 envs (8% of the default run). Slow enough to wait for the critic,
-    fast enough to commit within a run. (A choice; the SelMo paper gives no RHPO bounds.)"""
+    """KL bound on the categorical high level, KL(w_target(s) || w(s)); small on purpose (`rhpo_policy_loss`)."""
     init_log_temperature: float = 10.0
     """Initial temperature dual, softplus space (acme: 10)."""
     init_log_alpha_mean: float = 10.0
@@ -216,20 +189,15 @@ class Args:
 
     # -- evaluation, saving --
     eval_every: int = 4
-    """Iterations between evaluations (4 x 1024 x 50 ~ 2e5 env steps, SAC-X's spacing); also after
-    the first and the last iteration."""
+    """Iterations between evaluations (~2e5 env steps, SAC-X's spacing); also after the first and the last."""
     eval_rollouts: int = 20
     """Full episodes per evaluation (paper protocol: 20)."""
     eval_policy: Literal["argmax_component", "mixture_mean"] = "argmax_component"
-    """Deterministic evaluation policy: the mean of the component the high level rates most likely
-    (default: the action the agent's most likely mode takes; a skill's mean stays a skill's
-    action), or the mixture mean sum_c w_c mu_c (blends skills into actions none of them takes)."""
+    """Evaluation action: the mean of the most likely component, or the mixture mean (`deterministic_action`)."""
     checkpoint_every: int = 25
     """Iterations between full-state checkpoints (0: only at the end)."""
     checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
-    """Also checkpoint after the first iteration that ends this many seconds after the last
-    checkpoint (or the start), so that a crash loses minutes on a slow machine too; 0: by
-    iterations only."""
+    """Also checkpoint once this many seconds have passed since the last one (0: by iterations only)."""
 
 
 RUN_LENGTH_FLAGS = ("total_env_steps", "checkpoint_every", "checkpoint_every_s", "track")
@@ -240,116 +208,45 @@ _NOT_COMPUTATION = set(RUN_LENGTH_FLAGS) | {"exp_name", "seed", "run_root", "res
                                              "eval_rollouts"}
 
 
-def validate_args(args: Args) -> None:
-    """One-line ValueError for settings that cannot run."""
-    common.check_flags(args, positive=[
-        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "max_samples_per_traj",
-        "num_action_samples", "target_update_period", "eval_every", "eval_rollouts", "samples_per_insert", "policy_lr",
-        "critic_lr", "dual_lr", "epsilon", "epsilon_mean", "epsilon_stddev", "epsilon_categorical", "policy_init_scale"],
-        non_negative=["checkpoint_every", "checkpoint_every_s"], unit_interval=["discount", "retrace_lambda"])
-    common.check_seeds_and_replay(args)
-    if args.phase != "none" and args.num_skills <= 0:
-        raise ValueError(f"--num-skills must be positive with --phase {args.phase}, got {args.num_skills}")
-    for phase in ("early", "mid", "late"):
-        lo, hi = getattr(args, phase)
-        if not 0 <= lo < hi:
-            raise ValueError(f"--{phase} interval must satisfy 0 <= lo < hi, got ({lo}, {hi})")
-
-
-def learner_steps(args: Args) -> int:
-    """Learner steps per iteration (each iteration inserts num_envs trajectories)."""
-    return max(1, round(args.num_envs * args.samples_per_insert / args.batch_size))
-
-
-# =============================================================================================
-# Skills: snapshots from a SelMo bank
-# =============================================================================================
-class Skills(NamedTuple):
-    """The frozen components: stacked snapshot params (leading axis K) and how to run them."""
-
-    params: Any  # pytree, leading axis K; None when K = 0
-    indices: tuple  # positions in the bank
-    episodes: tuple  # training episodes of each chosen snapshot
-    obs_low: np.ndarray  # the bank's observation normaliser
-    obs_high: np.ndarray
-    init_scale: float  # the snapshots' Gaussian-head constants (bank config)
-    min_scale: float
-    bank_path: Optional[str]
-
-    @property
-    def num(self) -> int:
-        return len(self.indices)
-
-
-def resolve_bank_path(path: str) -> str:
-    """A selmo run directory -> its bank/; a manifest.json -> its folder; else `path` itself."""
-    if os.path.isfile(path):
-        return os.path.dirname(os.path.abspath(path))
-    if os.path.isdir(os.path.join(path, "bank")):
-        return os.path.join(path, "bank")
-    return path
-
-
-def phase_interval(args: Args) -> tuple[int, int]:
-    return tuple(getattr(args, args.phase))
-
-
-def select_snapshots(episodes: np.ndarray, interval: tuple[int, int], k: int, seed: int,
-                     allow_partial: bool = False) -> np.ndarray:
-    """K distinct bank positions with lo <= episode < hi, drawn uniformly (seeded), sorted.
-
-    Refuses (ValueError) a bank that ends before the interval does (unless `allow_partial`: then
-    its snapshots inside the interval are used) and an interval holding fewer than K snapshots.
-    """
-    episodes = np.asarray(episodes)
-    lo, hi = interval
-    last = int(episodes.max()) if episodes.size else -1
-    if last < lo or (last < hi - 1 and not allow_partial):
-        raise ValueError(f"snapshot bank too short for the interval [{lo}, {hi}) episodes: its last snapshot is "
-                         f"at episode {last}; train SelMo longer, pick another --phase, or pass "
-                         f"--allow-partial-interval")
-    inside = np.flatnonzero((episodes >= lo) & (episodes < hi))
-    if inside.size < k:
-        raise ValueError(f"snapshot bank has {inside.size} snapshots in [{lo}, {hi}) episodes, "
-                         f"--num-skills {k} needs at least {k}")
-    rng = np.random.default_rng(seed)
-    return np.sort(rng.choice(inside, size=k, replace=False))
-
-
-def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
-    """The K frozen snapshots of `args` (none for --phase none); one-line errors for a missing,
-    damaged, wrong-env or wrong-shape bank and a too-short interval."""
-    if args.phase == "none":
-        return Skills(None, (), (), np.zeros(0, np.float32), np.zeros(0, np.float32), 0.7, 1e-6, None)
-    if not args.bank:
-        raise ValueError(f"--phase {args.phase} needs --bank (a selmo_mjx.py run directory or bank); "
-                         "use --phase none for the no-skill baseline")
-    path = resolve_bank_path(args.bank)
-    bank = selmo_mjx.load_bank(path, expected_env=args.env)  # BankError (a ValueError) says why
-    if len(bank) == 0 or bank.params is None:
-        raise ValueError(f"snapshot bank {path} is empty")
-    p = bank.params["params"]
-    try:
-        out_dim = int(p["mean"]["kernel"].shape[-1])
-        in_dim = int(p["hidden_0"]["kernel"].shape[-2])
-    except (KeyError, TypeError, IndexError):
-        raise ValueError(f"snapshot bank {path} is damaged (its parameters are not a selmo_mjx Policy)") from None
-    if out_dim != act_size or in_dim != obs_size:
-        raise ValueError(f"snapshot bank {path} holds policies for obs {in_dim} / actions {out_dim}, "
-                         f"env {args.env!r} has obs {obs_size} / actions {act_size}")
-    seed = args.seed if args.skill_seed is None else args.skill_seed
-    idx = select_snapshots(bank.episodes, phase_interval(args), args.num_skills, seed, args.allow_partial_interval)
-    params = jax.tree.map(lambda x: np.asarray(x)[idx], bank.params)
-    cfg = bank.config or {}
-    return Skills(params, tuple(int(i) for i in idx), tuple(int(bank.episodes[i]) for i in idx),
-                  np.asarray(bank.obs_low, np.float32), np.asarray(bank.obs_high, np.float32),
-                  float(cfg.get("policy_init_scale", 0.7)), float(cfg.get("policy_min_scale", 1e-6)), path)
-
-
 # =============================================================================================
 # Networks and the mixture
 # =============================================================================================
+def normalize_obs(obs: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
+    """Fixed-bounds map of observations into [-1, 1], clipped (SelMo's normaliser)."""
+    low, high = jnp.asarray(low), jnp.asarray(high)
+    return jnp.clip(2.0 * (obs - low) / (high - low) - 1.0, -1.0, 1.0)
+
+
 _small_init = nn.initializers.variance_scaling(1e-4, "fan_in", "truncated_normal")
+
+
+class Policy(nn.Module):
+    """SelMo's Gaussian policy: [256, elu, 256, elu, 128, elu] torso, mean and softplus-stddev heads.
+    The trainable component, and the network of every frozen snapshot (same layer names)."""
+
+    action_size: int
+    hidden: Sequence[int] = (256, 256, 128)
+    init_scale: float = 0.7
+    min_scale: float = 1e-6
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs
+        for i, h in enumerate(self.hidden):
+            x = nn.elu(nn.Dense(h, name=f"hidden_{i}")(x))
+        mean = nn.Dense(self.action_size, kernel_init=_small_init, name="mean")(x)
+        raw = nn.Dense(self.action_size, kernel_init=_small_init, name="stddev")(x)
+        std = jax.nn.softplus(raw) * (self.init_scale / jax.nn.softplus(0.0)) + self.min_scale
+        return mean, std
+
+
+def snapshot_apply(params, obs, obs_bounds, init_scale: float, min_scale: float):
+    """(mean, stddev) of one SelMo snapshot at RAW observations, normalised with its bank's bounds;
+    the layer sizes are read from `params`."""
+    p = params["params"]
+    hidden = tuple(int(p[f"hidden_{i}"]["kernel"].shape[-1]) for i in range(len(p) - 2))
+    module = Policy(int(p["mean"]["kernel"].shape[-1]), hidden, init_scale, min_scale)
+    return module.apply(params, normalize_obs(obs, *obs_bounds))
 
 
 class HighLevel(nn.Module):
@@ -411,12 +308,12 @@ class Spec(NamedTuple):
     skill_init_scale: float
     skill_min_scale: float
     skill_shapes: tuple  # param shapes of one snapshot (flattened), for the cache key
-    episode_length: int  # >= traj_len: V(s') can share the E-step's rows (selmo_mjx.value_rows)
+    episode_length: int  # >= traj_len: V(s') can share the E-step's rows (value_rows)
 
 
 class Nets(NamedTuple):
     high: HighLevel
-    comp: selmo_mjx.Policy
+    comp: Policy
     critic: Critic
     norm: Any  # raw obs -> [-1, 1]
     skills: Any  # (frozen params, raw obs [..., obs]) -> (means, stds) [..., K, D], or None
@@ -429,7 +326,7 @@ def make_skills(spec: Spec):
     s_bounds = (jnp.asarray(spec.skill_obs_low, jnp.float32), jnp.asarray(spec.skill_obs_high, jnp.float32))
 
     def skills(frozen, obs):
-        one = lambda p: selmo_mjx.policy_apply(p, obs, s_bounds, spec.skill_init_scale, spec.skill_min_scale)  # noqa: E731
+        one = lambda p: snapshot_apply(p, obs, s_bounds, spec.skill_init_scale, spec.skill_min_scale)  # noqa: E731
         means, stds = jax.vmap(one)(jax.lax.stop_gradient(frozen))  # [K, ..., D]
         return jax.lax.stop_gradient((jnp.moveaxis(means, 0, -2), jnp.moveaxis(stds, 0, -2)))
 
@@ -439,7 +336,7 @@ def make_skills(spec: Spec):
 def make_nets(args: Args, spec: Spec) -> Nets:
     low, high = jnp.asarray(spec.obs_low, jnp.float32), jnp.asarray(spec.obs_high, jnp.float32)
     norm = lambda o: normalize_obs(o, low, high)  # noqa: E731
-    comp = selmo_mjx.Policy(spec.act_size, tuple(args.policy_hidden), args.policy_init_scale, args.policy_min_scale)
+    comp = Policy(spec.act_size, tuple(args.policy_hidden), args.policy_init_scale, args.policy_min_scale)
     return Nets(HighLevel(spec.num_skills + 1, tuple(args.high_level_hidden)), comp,
                 Critic(tuple(args.critic_hidden)), norm, make_skills(spec))
 
@@ -457,7 +354,9 @@ def mixture(nets: Nets, params, frozen, obs):
 
 
 def deterministic_action(logits, means, stds, how: str):
-    """The evaluation action of a mixture (see Args.eval_policy), clipped to [-1, 1]."""
+    """The evaluation action of a mixture, clipped to [-1, 1]: the mean of the component the high
+    level rates most likely (argmax_component: a skill's mean stays a skill's action), or the
+    mixture mean sum_c w_c mu_c (mixture_mean: blends skills into actions none of them takes)."""
     if how == "mixture_mean":
         a = jnp.sum(jax.nn.softmax(logits, -1)[..., None] * means, axis=-2)
     else:
@@ -467,8 +366,82 @@ def deterministic_action(logits, means, stds, how: str):
 
 
 # =============================================================================================
-# Losses
+# Losses: Gaussian math, Retrace, MPO (a copy of selmo_mjx.py's; tests/test_mpo_copies.py), the RHPO M-step
 # =============================================================================================
+def gaussian_log_prob(x, mean, std):
+    """Log density of a diagonal Gaussian: the per-dimension terms summed over the last axis."""
+    return jnp.sum(-0.5 * jnp.square((x - mean) / std) - jnp.log(std) - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
+
+
+def gaussian_kl(mean_p, std_p, mean_q, std_q):
+    """Per-dimension KL(N(mean_p, std_p) || N(mean_q, std_q))."""
+    return jnp.log(std_q / std_p) + (jnp.square(std_p) + jnp.square(mean_p - mean_q)) / (2.0 * jnp.square(std_q)) - 0.5
+
+
+def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount):
+    """Retrace Q targets of one trajectory (all inputs [T]), as a parallel scan (see selmo_mjx.py):
+    G_t = r_t + g (1 - term_t) [V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1}))]."""
+    shift = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])  # noqa: E731  (x_{t+1}, 0 at T)
+    keep = discount * (1.0 - terminal)
+    b = keep * (1.0 - episode_end) * shift(c)
+    a = reward + keep * v_next - b * shift(q_taken)
+
+    def compose(later, earlier):  # (f_t o f_{t+1} o ...)(x) = a + b x
+        return earlier[0] + earlier[1] * later[0], earlier[1] * later[1]
+
+    return jax.lax.associative_scan(compose, (a, b), reverse=True)[0]
+
+
+def trace_coefficients(log_rho, retrace_lambda: float):
+    """Retrace's truncated importance weights c = lambda * min(1, pi(a|s) / mu(a|s))."""
+    return retrace_lambda * jnp.minimum(1.0, jnp.exp(log_rho))
+
+
+def value_rows(obs, next_obs, truncation, one_truncation_per_trajectory: bool):
+    """The states ([B, R, O]) where the target mixture and critic are evaluated, and the row of
+    each s'_t ([B, T]): s_0..s_{T-1}, then s'_{T-1} and the true last observation of a truncation
+    (R = T + 2, enough when at most one time limit falls in a trajectory), else every s'_t (R = 2T)."""
+    B, T = truncation.shape
+    if not one_truncation_per_trajectory:
+        return jnp.concatenate([obs, next_obs], axis=1), jnp.broadcast_to(T + jnp.arange(T), (B, T))
+    tau = jnp.argmax(truncation, axis=1)  # the truncated step (0 if none: then its row is unused)
+    extra = jnp.stack([next_obs[:, T - 1], next_obs[jnp.arange(B), tau]], axis=1)
+    shifted = jnp.minimum(jnp.arange(T) + 1, T)  # s'_t = s_{t+1}; s'_{T-1} in row T
+    rows = jnp.where(truncation > 0, T + 1, shifted[None, :])
+    return jnp.concatenate([obs, extra], axis=1), rows
+
+
+_MPO_EPS = 1e-8
+_MIN_LOG_DUAL = -18.0
+
+
+def dual_value(x):
+    """A dual variable (temperature or KL multiplier) from its unconstrained parameter."""
+    return jax.nn.softplus(x) + _MPO_EPS
+
+
+def clip_duals(duals):
+    return jax.tree.map(lambda x: jnp.maximum(x, _MIN_LOG_DUAL), duals)
+
+
+def e_step_weights_and_temperature_loss(q_values, epsilon: float, temperature):
+    """Non-parametric E-step: weights softmax(Q / eta) over the N samples ([N, S]) and the
+    temperature dual eta * (epsilon + mean_S log mean_N exp(Q / eta))."""
+    tempered = jax.lax.stop_gradient(q_values) / temperature
+    weights = jax.lax.stop_gradient(jax.nn.softmax(tempered, axis=0))
+    log_mean_exp = jax.scipy.special.logsumexp(tempered, axis=0) - jnp.log(q_values.shape[0])
+    loss = temperature * (epsilon + jnp.mean(log_mean_exp))
+    return weights, jnp.squeeze(loss)
+
+
+def kl_penalty_and_dual_loss(kl, alpha, epsilon: float):
+    """alpha-weighted KL for the policy (alpha fixed) and the dual loss for alpha (KL fixed)."""
+    mean_kl = jnp.mean(kl, axis=0)
+    loss_kl = jnp.sum(jax.lax.stop_gradient(alpha) * mean_kl)
+    loss_alpha = jnp.sum(alpha * (epsilon - jax.lax.stop_gradient(mean_kl)))
+    return loss_kl, loss_alpha
+
+
 class Duals(NamedTuple):
     """Lagrange multipliers, softplus space."""
 
@@ -489,6 +462,15 @@ def init_duals(args: Args, act_size: int) -> Duals:
 def rhpo_policy_loss(duals: Duals, online_logits, target_logits, o_mean, o_std, t_mean, t_std,
                      skill_means, skill_stds, actions, q_values, args: Args):
     """RHPO M-step + duals on S states.
+
+    The categorical's bound epsilon_categorical (1e-4) is small on purpose: before the critic is
+    informative the E-step weights are noise, and a categorical that moves fast collapses onto
+    whichever component the noise favoured; a component whose weight is ~0 is never sampled in the
+    E-step again and cannot win weight back. The bound is relative to the target policy (copied
+    every 100 learner steps), so one period moves w by a Fisher-Rao length of about sqrt(2 * 1e-4)
+    = 0.014, while uniform-over-6 to one-hot is 2 arccos(6^-1/2) = 2.3 long: >= ~160 periods = 16K
+    learner steps = ~1.6M env steps at 1024 envs (8% of the default run). (A choice; the SelMo
+    paper gives no RHPO bounds.)
 
     logits [S, C]; o_*/t_* the trainable component online/target [S, D]; skill_* the frozen
     components [S, K, D] or None; actions from the target mixture [N, S, D]; q_values [N, S].
@@ -608,6 +590,12 @@ class TrainState(NamedTuple):
     key: jax.Array
 
 
+def learner_steps(args: Args) -> int:
+    """Learner steps per iteration K = round(num_envs * samples_per_insert / batch_size): each of the
+    num_envs trajectories an iteration inserts is drawn ~samples_per_insert times, up to its cap."""
+    return max(1, round(args.num_envs * args.samples_per_insert / args.batch_size))
+
+
 def _optimizers(args: Args):
     clip = optax.clip_by_global_norm(args.grad_norm_clip)
     return (optax.chain(clip, optax.adam(args.policy_lr)), optax.chain(clip, optax.adam(args.critic_lr)),
@@ -634,9 +622,9 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         S = B * T
         action = batch["action"].reshape(S, -1)
         # Target mixture and critic at the E-step's states s_t plus the few next states that
-        # are not some s_{t+1} (selmo_mjx.value_rows): R = T + 2 rows per trajectory, not 2T.
+        # are not some s_{t+1} (value_rows): R = T + 2 rows per trajectory, not 2T.
         truncation = batch["done"] * (1.0 - batch["terminal"])
-        states, next_rows = selmo_mjx.value_rows(batch["obs"], batch["next_obs"], truncation, one_truncation)
+        states, next_rows = value_rows(batch["obs"], batch["next_obs"], truncation, one_truncation)
         R = states.shape[1]
         rows = states.reshape(B * R, -1)
         t_logits, t_means, t_stds = mixture(nets, target_params, frozen, rows)  # [B R, C(, D)]
@@ -658,7 +646,7 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         # -- critic: Retrace with the target mixture against the stored behaviour mixture --
         obs_n = at_s(rows_n)
         log_pi = mixture_log_prob(action, t_logits, t_means, t_stds)
-        c = args.retrace_lambda * jnp.minimum(1.0, jnp.exp(log_pi - batch["logp"].reshape(-1)))
+        c = trace_coefficients(log_pi - batch["logp"].reshape(-1), args.retrace_lambda)
         q_taken = nets.critic.apply(target_critic_params, obs_n, action)
         g = jax.vmap(retrace_targets, in_axes=(0, 0, 0, 0, 0, 0, None))(
             batch["reward"], batch["terminal"], batch["done"], q_taken.reshape(B, T), v_next.reshape(B, T),
@@ -823,6 +811,110 @@ def _build(args: Args, spec: Spec):
                 iteration=jax.jit(iteration, donate_argnums=0), eval_policy=eval_policy)
 
 
+# =============================================================================================
+# Skills: K frozen snapshots from a SelMo bank
+# =============================================================================================
+class Skills(NamedTuple):
+    """The frozen components: stacked snapshot params (leading axis K) and how to run them."""
+
+    params: Any  # pytree, leading axis K; None when K = 0
+    indices: tuple  # positions in the bank
+    episodes: tuple  # training episodes of each chosen snapshot
+    obs_low: np.ndarray  # the bank's observation normaliser
+    obs_high: np.ndarray
+    init_scale: float  # the snapshots' Gaussian-head constants (bank config)
+    min_scale: float
+    bank_path: Optional[str]
+
+    @property
+    def num(self) -> int:
+        return len(self.indices)
+
+
+def resolve_bank_path(path: str) -> str:
+    """A selmo run directory -> its bank/; a manifest.json -> its folder; else `path` itself."""
+    if os.path.isfile(path):
+        return os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(os.path.join(path, "bank")):
+        return os.path.join(path, "bank")
+    return path
+
+
+def phase_interval(args: Args) -> tuple[int, int]:
+    return tuple(getattr(args, args.phase))
+
+
+def select_snapshots(episodes: np.ndarray, interval: tuple[int, int], k: int, seed: int,
+                     allow_partial: bool = False) -> np.ndarray:
+    """K distinct bank positions with lo <= episode < hi, drawn uniformly (seeded), sorted.
+
+    Refuses (ValueError) a bank that ends before the interval does (unless `allow_partial`: then
+    its snapshots inside the interval are used) and an interval holding fewer than K snapshots.
+    """
+    episodes = np.asarray(episodes)
+    lo, hi = interval
+    last = int(episodes.max()) if episodes.size else -1
+    if last < lo or (last < hi - 1 and not allow_partial):
+        raise ValueError(f"snapshot bank too short for the interval [{lo}, {hi}) episodes: its last snapshot is "
+                         f"at episode {last}; train SelMo longer, pick another --phase, or pass "
+                         f"--allow-partial-interval")
+    inside = np.flatnonzero((episodes >= lo) & (episodes < hi))
+    if inside.size < k:
+        raise ValueError(f"snapshot bank has {inside.size} snapshots in [{lo}, {hi}) episodes, "
+                         f"--num-skills {k} needs at least {k}")
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(inside, size=k, replace=False))
+
+
+def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
+    """The K frozen snapshots of `args` (none for --phase none); one-line errors for a missing,
+    damaged, wrong-env or wrong-shape bank and a too-short interval."""
+    if args.phase == "none":
+        return Skills(None, (), (), np.zeros(0, np.float32), np.zeros(0, np.float32), 0.7, 1e-6, None)
+    if not args.bank:
+        raise ValueError(f"--phase {args.phase} needs --bank (a selmo_mjx.py run directory or bank); "
+                         "use --phase none for the no-skill baseline")
+    path = resolve_bank_path(args.bank)
+    bank = common.load_bank(path, expected_env=args.env)  # BankError (a ValueError) says why
+    if len(bank) == 0 or bank.params is None:
+        raise ValueError(f"snapshot bank {path} is empty")
+    p = bank.params["params"]
+    try:
+        out_dim = int(p["mean"]["kernel"].shape[-1])
+        in_dim = int(p["hidden_0"]["kernel"].shape[-2])
+    except (KeyError, TypeError, IndexError):
+        raise ValueError(f"snapshot bank {path} is damaged (its parameters are not a selmo_mjx Policy)") from None
+    if out_dim != act_size or in_dim != obs_size:
+        raise ValueError(f"snapshot bank {path} holds policies for obs {in_dim} / actions {out_dim}, "
+                         f"env {args.env!r} has obs {obs_size} / actions {act_size}")
+    seed = args.seed if args.skill_seed is None else args.skill_seed
+    idx = select_snapshots(bank.episodes, phase_interval(args), args.num_skills, seed, args.allow_partial_interval)
+    params = jax.tree.map(lambda x: np.asarray(x)[idx], bank.params)
+    cfg = bank.config or {}
+    return Skills(params, tuple(int(i) for i in idx), tuple(int(bank.episodes[i]) for i in idx),
+                  np.asarray(bank.obs_low, np.float32), np.asarray(bank.obs_high, np.float32),
+                  float(cfg.get("policy_init_scale", 0.7)), float(cfg.get("policy_min_scale", 1e-6)), path)
+
+
+# =============================================================================================
+# Training loop
+# =============================================================================================
+def validate_args(args: Args) -> None:
+    """One-line ValueError for settings that cannot run."""
+    common.check_flags(args, positive=[
+        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "max_samples_per_traj",
+        "num_action_samples", "target_update_period", "eval_every", "eval_rollouts", "samples_per_insert", "policy_lr",
+        "critic_lr", "dual_lr", "epsilon", "epsilon_mean", "epsilon_stddev", "epsilon_categorical", "policy_init_scale"],
+        non_negative=["checkpoint_every", "checkpoint_every_s"], unit_interval=["discount", "retrace_lambda"])
+    common.check_seeds_and_replay(args)
+    if args.phase != "none" and args.num_skills <= 0:
+        raise ValueError(f"--num-skills must be positive with --phase {args.phase}, got {args.num_skills}")
+    for phase in ("early", "mid", "late"):
+        lo, hi = getattr(args, phase)
+        if not 0 <= lo < hi:
+            raise ValueError(f"--{phase} interval must satisfy 0 <= lo < hi, got ({lo}, {hi})")
+
+
 def make_env(args: Args):
     overrides = {} if args.episode_length is None else {"episode_length": args.episode_length}
     return envs.make(args.env, **overrides)
@@ -840,61 +932,6 @@ def make_spec(args: Args, env, skills: Skills) -> Spec:
                 int(env.episode_length))
 
 
-# =============================================================================================
-# Checkpoints (orbax; temp folder renamed when complete, two newest kept)
-# =============================================================================================
-def _ckpt_manager(run_dir: str, create: bool):
-    import orbax.checkpoint as ocp
-
-    return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, "checkpoints")),
-                                 options=ocp.CheckpointManagerOptions(max_to_keep=2, create=create))
-
-
-def save_checkpoint(run_dir: str, step: int, ts: TrainState, meta: dict) -> None:
-    import orbax.checkpoint as ocp
-
-    leaves = {f"{i:05d}": x for i, x in enumerate(jax.tree.leaves(ts)) if x.size}  # orbax skips 0-size
-    with _ckpt_manager(run_dir, create=True) as mgr:
-        mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(leaves), meta=ocp.args.JsonSave(meta)),
-                 force=True)
-        mgr.wait_until_finished()
-    common.write_file_digests(os.path.join(run_dir, "checkpoints", str(step)))  # see selmo_mjx.save_checkpoint
-
-
-def restore_checkpoint(run_dir: str, template: TrainState) -> tuple[TrainState, dict]:
-    """Latest checkpoint shaped like `template`; one-line ValueError if missing or unusable."""
-    import orbax.checkpoint as ocp
-
-    if not os.path.isdir(os.path.join(run_dir, "checkpoints")):
-        raise ValueError(common.no_checkpoint_message(run_dir, "rhpo_mjx.py"))
-    t_leaves, treedef = jax.tree.flatten(template)
-    abstract = {f"{i:05d}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
-                for i, x in enumerate(t_leaves) if x.size}
-    with _ckpt_manager(run_dir, create=False) as mgr:
-        step = mgr.latest_step()
-        if step is None:
-            raise ValueError(common.no_checkpoint_message(run_dir, "rhpo_mjx.py"))
-        problem = common.file_digest_problem(os.path.join(run_dir, "checkpoints", str(step)))
-        if problem:
-            raise ValueError(f"checkpoint {run_dir}/checkpoints/{step} is damaged ({problem}); "
-                             "delete that folder to fall back to the previous one")
-        try:
-            out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
-                                                            meta=ocp.args.JsonRestore()))
-        except Exception as e:  # orbax/tensorstore raise many types; all mean the same here
-            msg = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
-            raise ValueError(f"checkpoint {run_dir}/checkpoints/{step} is damaged or from another config "
-                             f"({type(e).__name__}: {msg})") from None
-    leaves = [out["state"][f"{i:05d}"] if x.size else x for i, x in enumerate(t_leaves)]
-    for got, want in zip(leaves, t_leaves):
-        if got.shape != want.shape or got.dtype != want.dtype:
-            raise ValueError(f"checkpoint {run_dir}/checkpoints/{step} does not match this config")
-    return jax.tree.unflatten(treedef, leaves), out["meta"]
-
-
-# =============================================================================================
-# Training loop
-# =============================================================================================
 def _resume_args(cli: Args) -> Args:
     path = os.path.join(cli.resume, "config.json")
     if not os.path.exists(path):
@@ -972,7 +1009,7 @@ def train(args: Args, progress: bool = True) -> str:
                 rows=[[] for _ in seed_args],
                 eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 7)).tolist())
     if resuming:
-        ts, saved = restore_checkpoint(run_dirs[0], ts)
+        ts, saved = common.restore_checkpoint(run_dirs[0], ts, "rhpo_mjx.py")
         host.update(saved, episodes=[saved["episodes"]], rows=[saved["rows"]])
         if _tree_digest(jax.tree.map(lambda x: x[0], ts.frozen)) != _tree_digest(skills[0].params):
             raise ValueError(f"the bank's snapshots {list(skills[0].indices)} differ from the skills {run_dirs[0]} "
@@ -1010,15 +1047,8 @@ def train(args: Args, progress: bool = True) -> str:
         host["eval_key"] = np.asarray(key).tolist()
         res = common.evaluate_policies(fns["env"], fns["eval_policy"], {"params": ts.params, "frozen": ts.frozen},
                                        k_eval, args.eval_rollouts)
-        for i, (run_dir, w) in enumerate(zip(run_dirs, writers)):
-            row = dict(env_steps=host["env_steps"], episodes=host["episodes"][i],
-                       eval_return_mean=float(res[f"{args.task}_mean"][i]),
-                       eval_return_std=float(res[f"{args.task}_std"][i]), wall_time=round(host["wall_time"], 3))
-            host["rows"][i].append(row)
-            common.write_learning_curve_csv(os.path.join(run_dir, common.LEARNING_CURVE_CSV), host["rows"][i])
-            for t in fns["env"].task_names:
-                w.add_scalar(f"eval/{t}_return_mean", float(res[f"{t}_mean"][i]), host["env_steps"])
-            w.add_scalar(f"eval/{args.task}_return_std", row["eval_return_std"], host["env_steps"])
+        common.log_learning_curves(run_dirs, writers, host["rows"], res, args.task, fns["env"].task_names,
+                                   host["env_steps"], host["episodes"], host["wall_time"])
         return float(np.mean(res[f"{args.task}_mean"]))
 
     last_save = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
@@ -1026,7 +1056,7 @@ def train(args: Args, progress: bool = True) -> str:
     def save(it):
         for i, run_dir in enumerate(run_dirs):
             meta = dict(host, episodes=host["episodes"][i], rows=host["rows"][i])
-            save_checkpoint(run_dir, it, seed_state(ts, i, args.num_envs), meta)
+            common.save_checkpoint(run_dir, it, seed_state(ts, i, args.num_envs), meta)
         last_save[0] = time.time()
 
     start_iteration = host["iteration"]

@@ -18,7 +18,8 @@ intention's policy head and Q head learn off-policy from that replay on its own 
 MPO rather than SAC's entropy-regularised policy step: the project's other scripts (selmo_mjx.py,
 rhpo_mjx.py) use MPO, so the comparison in the RHPO figure differs only in what it should (hand-
 designed auxiliary rewards vs. SelMo skills), not in the policy optimiser. The loss, Retrace and the
-Gaussian math are selmo_mjx.py's own functions, vmapped over intentions, not a copy.
+Gaussian math are a copy of selmo_mjx.py's, vmapped over intentions (a standalone file; the copies are
+kept equal by tests/test_mpo_copies.py).
 
 Networks (the SelMo sizes, DESIGN.md; heads per intention on a shared torso, as in SAC-X):
   policy: obs in [-1, 1] -> FC256 elu FC256 elu (shared) -> per intention FC128 -> Gaussian head
@@ -55,10 +56,9 @@ import os
 import sys
 import time
 import warnings
-from typing import Literal, Optional
+from typing import Literal, NamedTuple, Optional
 
 import flax.linen as nn
-import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -67,10 +67,11 @@ import tyro
 
 import common
 import envs
-# The MPO loss, Retrace and the Gaussian math are SelMo's: one implementation, tested in tests/test_selmo.py.
-from selmo_mjx import clip_duals, gaussian_log_prob, init_duals, mpo_loss, retrace_targets, trace_coefficients
 
 
+# ===============================================================================================
+# Config
+# ===============================================================================================
 @dataclasses.dataclass(frozen=True)
 class Args:
     # -- experiment ------------------------------------------------------------------------------
@@ -79,11 +80,7 @@ class Args:
     seed: int = 1
     """Seed of every random draw (networks, envs, scheduler, sampling)."""
     num_seeds: int = 1
-    """Train seeds seed, seed+1, ..., seed+num_seeds-1 side by side in this one process (paper
-    Fig 5: 5 seeds). Each seed has its own networks, scheduler, replay and envs and its own run
-    directory, written as a single-seed run would be (its checkpoint resumes as one); the learners
-    are batched with jax.vmap and all seeds' envs step as one batch. Evaluation rollouts of all
-    seeds start from the first seed's evaluation key (common random starts)."""
+    """Train seeds seed .. seed+num_seeds-1 side by side in one process, one run directory each (README, "seeds")."""
     run_root: str = "runs"
     """Parent of the run directories runs/{env}__{exp_name}__{seed}__{int(time)}."""
     track: bool = False
@@ -93,8 +90,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """W&B entity (team)."""
     resume: Optional[str] = None
-    """A run directory to continue exactly from its checkpoint; its saved config is used, except
-    total_env_steps, checkpoint_every_s, track and resume, which come from this command line."""
+    """Run directory to continue exactly; its config is used, except total_env_steps, checkpoint_every_s and track."""
     # -- environment and intentions --------------------------------------------------------------
     env: str = "jaco"
     """Env name for envs.make."""
@@ -112,9 +108,7 @@ class Args:
     schedule: Literal["sacu", "sacq"] = "sacu"
     """SAC-U: uniform random intention; SAC-Q: Boltzmann over the learned main-task return table."""
     schedule_period: int = 100
-    """Steps between scheduling decisions, counted from the episode start. SAC-X switched every
-    150 steps at 20 Hz (7.5 s); 100 (5 s) gives JACO's 400-step episode four whole slots and makes
-    every 50-step segment the work of one intention."""
+    """Steps between scheduling decisions from the episode start (SAC-X: 150 at 20 Hz; see `schedule_choose`)."""
     sacq_temperature: float = 1.0
     """SAC-Q Boltzmann temperature, in units of summed main-task reward."""
     sacq_epsilon: float = 0.1
@@ -129,8 +123,7 @@ class Args:
     batch_size: int = 64
     """Trajectories per learner step."""
     samples_per_insert: float = 32.0
-    """Average times each trajectory is sampled: K = round(this * num_envs / batch_size) learner
-    steps per iteration (num_envs new trajectories), unless learner_steps is set."""
+    """Each inserted trajectory is drawn about this many times (`learner_steps_per_iteration`)."""
     learner_steps: int = 0
     """K learner steps per iteration; 0 derives it from samples_per_insert."""
     learning_starts: int = 1000
@@ -185,21 +178,18 @@ class Args:
     """Smallest policy stddev."""
     # -- evaluation, logging, checkpoints --------------------------------------------------------
     eval_every: int = 200_000
-    """Env steps between evaluations of the main-task policy (also after the first and last
-    iteration)."""
+    """Env steps between evaluations of the main-task policy (also after the first and last iteration)."""
     eval_episodes: int = 20
     """Rollouts per evaluation, policy mean, full episodes."""
     checkpoint_every: int = 100
     """Iterations between checkpoints (full state incl. replay; 0: only at the end)."""
     checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
-    """Also checkpoint after the first iteration that ends this many seconds after the last
-    checkpoint (or the start), so that a crash loses minutes on a slow machine too; 0: by
-    iterations only."""
+    """Also checkpoint once this many seconds have passed since the last one (0: by iterations only)."""
 
 
-# ================================================================================================
+# ===============================================================================================
 # Networks
-# ================================================================================================
+# ===============================================================================================
 class MultiDense(nn.Module):
     """One dense layer per intention: (..., heads, in) -> (..., heads, out)."""
 
@@ -255,9 +245,6 @@ class Critic(nn.Module):
         return MultiDense(self.heads, 1)(x)[..., 0]
 
 
-# ================================================================================================
-# Setup: dims, networks, learner state, replay
-# ================================================================================================
 @dataclasses.dataclass(frozen=True)
 class Spec:
     obs_dim: int
@@ -276,6 +263,241 @@ def make_networks(args: Args, spec: Spec):
     return policy, critic
 
 
+def normaliser(obs_bounds):
+    low, high = (jnp.asarray(b, jnp.float32) for b in obs_bounds)
+
+    def normalise(obs):
+        return jnp.clip(2.0 * (obs - low) / (high - low) - 1.0, -1.0, 1.0)
+
+    return normalise
+
+
+# ===============================================================================================
+# Losses: Gaussian math, Retrace, decoupled MPO (a copy of selmo_mjx.py's; tests/test_mpo_copies.py)
+# ===============================================================================================
+def gaussian_log_prob(x, mean, std):
+    """Log density of a diagonal Gaussian: the per-dimension terms summed over the last axis."""
+    return jnp.sum(-0.5 * jnp.square((x - mean) / std) - jnp.log(std) - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
+
+
+def gaussian_kl(mean_p, std_p, mean_q, std_q):
+    """Per-dimension KL(N(mean_p, std_p) || N(mean_q, std_q))."""
+    return jnp.log(std_q / std_p) + (jnp.square(std_p) + jnp.square(mean_p - mean_q)) / (2.0 * jnp.square(std_q)) - 0.5
+
+
+def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount):
+    """Retrace Q targets of one trajectory (all inputs [T]), as a parallel scan (see selmo_mjx.py):
+    G_t = r_t + g (1 - term_t) [V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1}))]."""
+    shift = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])  # noqa: E731  (x_{t+1}, 0 at T)
+    keep = discount * (1.0 - terminal)
+    b = keep * (1.0 - episode_end) * shift(c)
+    a = reward + keep * v_next - b * shift(q_taken)
+
+    def compose(later, earlier):  # (f_t o f_{t+1} o ...)(x) = a + b x
+        return earlier[0] + earlier[1] * later[0], earlier[1] * later[1]
+
+    return jax.lax.associative_scan(compose, (a, b), reverse=True)[0]
+
+
+def trace_coefficients(log_rho, retrace_lambda: float):
+    """Retrace's truncated importance weights c = lambda * min(1, pi(a|s) / mu(a|s))."""
+    return retrace_lambda * jnp.minimum(1.0, jnp.exp(log_rho))
+
+
+class Duals(NamedTuple):
+    """MPO Lagrange multipliers in softplus space (acme's MPOParams)."""
+
+    log_temperature: jax.Array  # [1]
+    log_alpha_mean: jax.Array  # [D] per-dim, else [1]
+    log_alpha_stddev: jax.Array  # [D] per-dim, else [1]
+    log_penalty_temperature: jax.Array  # [1] (unused without action penalisation)
+
+
+def init_duals(args: Args, action_size: int) -> Duals:
+    """One intention's duals (the learner tiles them over intentions)."""
+    d = action_size if args.per_dim_constraining else 1
+    return Duals(
+        jnp.full((1,), args.init_log_temperature, jnp.float32),
+        jnp.full((d,), args.init_log_alpha_mean, jnp.float32),
+        jnp.full((d,), args.init_log_alpha_stddev, jnp.float32),
+        jnp.full((1,), args.init_log_temperature, jnp.float32),
+    )
+
+
+_MPO_EPS = 1e-8
+_MIN_LOG_DUAL = -18.0
+
+
+def dual_value(x):
+    """A dual variable (temperature or KL multiplier) from its unconstrained parameter."""
+    return jax.nn.softplus(x) + _MPO_EPS
+
+
+def e_step_weights_and_temperature_loss(q_values, epsilon: float, temperature):
+    """Non-parametric E-step: weights softmax(Q / eta) over the N samples ([N, S]) and the
+    temperature dual eta * (epsilon + mean_S log mean_N exp(Q / eta)); its gradient in eta is
+    epsilon - KL(weights || uniform), so eta rises while the E-step moves too far."""
+    tempered = jax.lax.stop_gradient(q_values) / temperature
+    weights = jax.lax.stop_gradient(jax.nn.softmax(tempered, axis=0))
+    log_mean_exp = jax.scipy.special.logsumexp(tempered, axis=0) - jnp.log(q_values.shape[0])
+    loss = temperature * (epsilon + jnp.mean(log_mean_exp))
+    return weights, jnp.squeeze(loss)
+
+
+def kl_penalty_and_dual_loss(kl, alpha, epsilon: float):
+    """alpha-weighted KL for the policy (alpha fixed) and the dual loss for alpha (KL fixed)."""
+    mean_kl = jnp.mean(kl, axis=0)
+    loss_kl = jnp.sum(jax.lax.stop_gradient(alpha) * mean_kl)
+    loss_alpha = jnp.sum(alpha * (epsilon - jax.lax.stop_gradient(mean_kl)))
+    return loss_kl, loss_alpha
+
+
+def mpo_loss(duals: Duals, online_mean, online_std, target_mean, target_std, actions, q_values, args: Args):
+    """Decoupled Gaussian MPO (Abdolmaleki et al. 2018, acme's layout).
+
+    online_*/target_*: [S, D]; actions sampled from the target policy [N, S, D]; q_values [N, S].
+    The online policy is split into N(online_mean, target_std) (trained by the mean-KL) and
+    N(target_mean, online_std) (trained by the stddev-KL), each fitted to the E-step weights.
+    """
+    temperature = dual_value(duals.log_temperature)
+    alpha_mean, alpha_std = dual_value(duals.log_alpha_mean), dual_value(duals.log_alpha_stddev)
+    weights, loss_temperature = e_step_weights_and_temperature_loss(q_values, args.epsilon, temperature)
+    kl_q = jnp.sum(weights * jnp.log(q_values.shape[0] * weights + 1e-8), axis=0)  # diagnostics
+    if args.action_penalization:
+        # MO-MPO: a second objective, -|a - clip(a)|, with its own temperature, weights added.
+        cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)
+        pen_w, pen_loss = e_step_weights_and_temperature_loss(cost, args.epsilon_penalty, dual_value(duals.log_penalty_temperature))
+        weights = weights + pen_w
+        loss_temperature = loss_temperature + pen_loss
+
+    def cross_entropy(mean, std):
+        log_prob = gaussian_log_prob(actions, mean, std)  # [N, S]
+        return jnp.mean(-jnp.sum(weights * log_prob, axis=0))
+
+    loss_policy = cross_entropy(online_mean, target_std) + cross_entropy(target_mean, online_std)
+    kl_mean = gaussian_kl(target_mean, target_std, online_mean, target_std)  # [S, D]
+    kl_std = gaussian_kl(target_mean, target_std, target_mean, online_std)
+    if not args.per_dim_constraining:
+        kl_mean, kl_std = kl_mean.sum(-1, keepdims=True), kl_std.sum(-1, keepdims=True)
+    loss_kl_mean, loss_alpha_mean = kl_penalty_and_dual_loss(kl_mean, alpha_mean, args.epsilon_mean)
+    loss_kl_std, loss_alpha_std = kl_penalty_and_dual_loss(kl_std, alpha_std, args.epsilon_stddev)
+    loss = loss_policy + loss_kl_mean + loss_kl_std + loss_alpha_mean + loss_alpha_std + loss_temperature
+    stats = {
+        "mpo/temperature": jnp.mean(temperature),
+        "mpo/alpha_mean": jnp.mean(alpha_mean),
+        "mpo/alpha_stddev": jnp.mean(alpha_std),
+        "mpo/kl_q_rel": jnp.mean(kl_q) / args.epsilon,
+        "mpo/kl_mean_rel": jnp.mean(kl_mean) / args.epsilon_mean,
+        "mpo/kl_stddev_rel": jnp.mean(kl_std) / args.epsilon_stddev,
+        "mpo/pi_stddev": jnp.mean(online_std),
+        "mpo/q_min": jnp.mean(jnp.min(q_values, axis=0)),
+        "mpo/q_max": jnp.mean(jnp.max(q_values, axis=0)),
+        "losses/policy_loss": loss_policy,
+    }
+    return loss, stats
+
+
+def clip_duals(duals: Duals) -> Duals:
+    return jax.tree.map(lambda x: jnp.maximum(x, _MIN_LOG_DUAL), duals)
+
+
+# ===============================================================================================
+# Replay: FIFO of T-step segments, sampled uniformly
+# ===============================================================================================
+def init_replay(args: Args, spec: Spec):
+    c, t = args.replay_size, args.traj_len
+    z = lambda *shape, dtype=jnp.float32: jnp.zeros((c, t) + shape, dtype)  # noqa: E731
+    data = {
+        "obs": z(spec.obs_dim),
+        "next_obs": z(spec.obs_dim),  # true next obs (obs_before_reset), differs from obs[t+1] at episode ends
+        "action": z(spec.action_dim),
+        "reward": z(spec.num_intentions),
+        "terminal": z(),
+        "done": z(),
+        "logp_mu": z(),
+        "intention": z(dtype=jnp.int32),
+    }
+    return {"data": data, "pos": jnp.zeros((), jnp.int32), "size": jnp.zeros((), jnp.int32)}
+
+
+def replay_insert(replay, segments):
+    """FIFO insert of segments (N, T, ...)."""
+    n = jax.tree.leaves(segments)[0].shape[0]
+    capacity = jax.tree.leaves(replay["data"])[0].shape[0]
+    idx = (replay["pos"] + jnp.arange(n)) % capacity
+    data = jax.tree.map(lambda buf, x: buf.at[idx].set(x), replay["data"], segments)
+    return {"data": data, "pos": (replay["pos"] + n) % capacity, "size": jnp.minimum(replay["size"] + n, capacity)}
+
+
+def replay_sample(replay, key, batch_size):
+    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(replay["size"], 1))
+    return jax.tree.map(lambda buf: buf[idx], replay["data"])
+
+
+# ===============================================================================================
+# Scheduler (per actor)
+# ===============================================================================================
+def init_scheduler(args: Args, spec: Spec, num_envs: int):
+    slots = num_slots(args, spec)
+    return {
+        "intention": jnp.zeros((num_envs,), jnp.int32),
+        "ep_step": jnp.zeros((num_envs,), jnp.int32),
+        "choices": jnp.zeros((num_envs, slots), jnp.int32),  # intention chosen in each slot of the episode
+        "slot_return": jnp.zeros((num_envs, slots)),  # main-task reward collected in each slot
+        "q_table": jnp.zeros((slots, spec.num_intentions)),  # SAC-Q: main-task return-to-go per (slot, intention)
+    }
+
+
+def num_slots(args: Args, spec: Spec) -> int:
+    return -(-spec.episode_length // args.schedule_period)
+
+
+def schedule_choose(sched, key, args: Args, num_intentions: int):
+    """Before acting: actors at a period boundary of their episode draw a new intention. SAC-X
+    switched every 150 steps at 20 Hz (7.5 s); the default 100 (5 s) gives JACO's 400-step episode
+    four whole slots and makes every 50-step segment the work of one intention."""
+    slots = sched["choices"].shape[1]
+    slot = jnp.minimum(sched["ep_step"] // args.schedule_period, slots - 1)
+    boundary = sched["ep_step"] % args.schedule_period == 0
+    k_u, k_b, k_e = jax.random.split(key, 3)
+    n = slot.shape[0]
+    uniform = jax.random.randint(k_u, (n,), 0, num_intentions)
+    if args.schedule == "sacq":
+        logits = sched["q_table"][slot] / args.sacq_temperature  # (n, I)
+        boltzmann = jax.random.categorical(k_b, logits)
+        explore = jax.random.uniform(k_e, (n,)) < args.sacq_epsilon
+        choice = jnp.where(explore, uniform, boltzmann)
+    else:
+        choice = uniform
+    intention = jnp.where(boundary, choice, sched["intention"])
+    choices = sched["choices"].at[jnp.arange(n), slot].set(intention)
+    return {**sched, "intention": intention, "choices": choices}, slot
+
+
+def schedule_observe(sched, slot, main_reward, done, args: Args):
+    """After the step: book the main-task reward; at episode ends update the SAC-Q table (the
+    return-to-go from each visited slot, credited to the intention chosen there) and restart."""
+    n, slots = sched["choices"].shape
+    slot_return = sched["slot_return"].at[jnp.arange(n), slot].add(main_reward)
+    return_to_go = jnp.flip(jnp.cumsum(jnp.flip(slot_return, 1), 1), 1)  # (n, slots)
+    visited = (jnp.arange(slots)[None, :] <= slot[:, None]) & (done[:, None] > 0)
+    onehot = jax.nn.one_hot(sched["choices"], sched["q_table"].shape[1]) * visited[..., None]  # (n, slots, I)
+    counts = jnp.sum(onehot, axis=0)
+    sums = jnp.sum(onehot * return_to_go[..., None], axis=0)
+    q = sched["q_table"]
+    q_table = jnp.where(counts > 0, q + args.sacq_lr * (sums / jnp.maximum(counts, 1.0) - q), q)
+    ended = done > 0
+    return {
+        **sched,
+        "ep_step": jnp.where(ended, 0, sched["ep_step"] + 1),
+        "slot_return": jnp.where(ended[:, None], 0.0, slot_return),
+        "q_table": q_table,
+    }
+
+
+# ===============================================================================================
+# Learner and the jitted iteration
+# ===============================================================================================
 def make_optimizers(args: Args):
     policy_opt = optax.chain(optax.clip_by_global_norm(args.grad_clip), optax.adam(args.policy_lr))
     critic_opt = optax.chain(optax.clip_by_global_norm(args.grad_clip), optax.adam(args.critic_lr))
@@ -307,48 +529,6 @@ def init_learner(key, args: Args, spec: Spec):
     }
 
 
-def init_replay(args: Args, spec: Spec):
-    c, t = args.replay_size, args.traj_len
-    z = lambda *shape, dtype=jnp.float32: jnp.zeros((c, t) + shape, dtype)  # noqa: E731
-    data = {
-        "obs": z(spec.obs_dim),
-        "next_obs": z(spec.obs_dim),  # true next obs (obs_before_reset), differs from obs[t+1] at episode ends
-        "action": z(spec.action_dim),
-        "reward": z(spec.num_intentions),
-        "terminal": z(),
-        "done": z(),
-        "logp_mu": z(),
-        "intention": z(dtype=jnp.int32),
-    }
-    return {"data": data, "pos": jnp.zeros((), jnp.int32), "size": jnp.zeros((), jnp.int32)}
-
-
-def replay_insert(replay, segments):
-    """FIFO insert of segments (N, T, ...)."""
-    n = jax.tree.leaves(segments)[0].shape[0]
-    capacity = jax.tree.leaves(replay["data"])[0].shape[0]
-    idx = (replay["pos"] + jnp.arange(n)) % capacity
-    data = jax.tree.map(lambda buf, x: buf.at[idx].set(x), replay["data"], segments)
-    return {"data": data, "pos": (replay["pos"] + n) % capacity, "size": jnp.minimum(replay["size"] + n, capacity)}
-
-
-def replay_sample(replay, key, batch_size):
-    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(replay["size"], 1))
-    return jax.tree.map(lambda buf: buf[idx], replay["data"])
-
-
-def normaliser(obs_bounds):
-    low, high = (jnp.asarray(b, jnp.float32) for b in obs_bounds)
-
-    def normalise(obs):
-        return jnp.clip(2.0 * (obs - low) / (high - low) - 1.0, -1.0, 1.0)
-
-    return normalise
-
-
-# ================================================================================================
-# Learner
-# ================================================================================================
 def bootstrap_states(obs, next_obs, done):
     """(B, T+1, D) states x with x_{t+1} = s'_t, the TRUE next state of step t, and x_0 = s_0.
 
@@ -444,97 +624,9 @@ def make_learner_update(args: Args, spec: Spec, normalise):
     return update
 
 
-# ================================================================================================
-# Scheduler (per actor)
-# ================================================================================================
-def init_scheduler(args: Args, spec: Spec, num_envs: int):
-    slots = num_slots(args, spec)
-    return {
-        "intention": jnp.zeros((num_envs,), jnp.int32),
-        "ep_step": jnp.zeros((num_envs,), jnp.int32),
-        "choices": jnp.zeros((num_envs, slots), jnp.int32),  # intention chosen in each slot of the episode
-        "slot_return": jnp.zeros((num_envs, slots)),  # main-task reward collected in each slot
-        "q_table": jnp.zeros((slots, spec.num_intentions)),  # SAC-Q: main-task return-to-go per (slot, intention)
-    }
-
-
-def num_slots(args: Args, spec: Spec) -> int:
-    return -(-spec.episode_length // args.schedule_period)
-
-
-def schedule_choose(sched, key, args: Args, num_intentions: int):
-    """Before acting: actors at a period boundary of their episode draw a new intention."""
-    slots = sched["choices"].shape[1]
-    slot = jnp.minimum(sched["ep_step"] // args.schedule_period, slots - 1)
-    boundary = sched["ep_step"] % args.schedule_period == 0
-    k_u, k_b, k_e = jax.random.split(key, 3)
-    n = slot.shape[0]
-    uniform = jax.random.randint(k_u, (n,), 0, num_intentions)
-    if args.schedule == "sacq":
-        logits = sched["q_table"][slot] / args.sacq_temperature  # (n, I)
-        boltzmann = jax.random.categorical(k_b, logits)
-        explore = jax.random.uniform(k_e, (n,)) < args.sacq_epsilon
-        choice = jnp.where(explore, uniform, boltzmann)
-    else:
-        choice = uniform
-    intention = jnp.where(boundary, choice, sched["intention"])
-    choices = sched["choices"].at[jnp.arange(n), slot].set(intention)
-    return {**sched, "intention": intention, "choices": choices}, slot
-
-
-def schedule_observe(sched, slot, main_reward, done, args: Args):
-    """After the step: book the main-task reward; at episode ends update the SAC-Q table (the
-    return-to-go from each visited slot, credited to the intention chosen there) and restart."""
-    n, slots = sched["choices"].shape
-    slot_return = sched["slot_return"].at[jnp.arange(n), slot].add(main_reward)
-    return_to_go = jnp.flip(jnp.cumsum(jnp.flip(slot_return, 1), 1), 1)  # (n, slots)
-    visited = (jnp.arange(slots)[None, :] <= slot[:, None]) & (done[:, None] > 0)
-    onehot = jax.nn.one_hot(sched["choices"], sched["q_table"].shape[1]) * visited[..., None]  # (n, slots, I)
-    counts = jnp.sum(onehot, axis=0)
-    sums = jnp.sum(onehot * return_to_go[..., None], axis=0)
-    q = sched["q_table"]
-    q_table = jnp.where(counts > 0, q + args.sacq_lr * (sums / jnp.maximum(counts, 1.0) - q), q)
-    ended = done > 0
-    return {
-        **sched,
-        "ep_step": jnp.where(ended, 0, sched["ep_step"] + 1),
-        "slot_return": jnp.where(ended[:, None], 0.0, slot_return),
-        "q_table": q_table,
-    }
-
-
-# ================================================================================================
-# Environment, collection, evaluation, the jitted iteration
-# ================================================================================================
-def make_env(args: Args):
-    overrides = {"episode_length": args.episode_length} if args.episode_length else {}
-    return envs.make(args.env, **overrides)
-
-
-def make_spec(args: Args, env) -> Spec:
-    intentions = (args.task,) + tuple(args.aux)
-    missing = [t for t in intentions if t not in env.task_names]
-    if missing:
-        raise ValueError(f"unknown task(s) {missing} for env {args.env!r}; its tasks: {env.task_names}")
-    if len(set(intentions)) != len(intentions):
-        raise ValueError(f"intentions must be distinct, got {intentions}")
-    return Spec(env.observation_size, env.action_size, intentions, env.episode_length)
-
-
-def validate_args(args: Args) -> None:
-    """One-line ValueError for settings that cannot run (before anything is built or written)."""
-    common.check_flags(args, positive=[
-        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "schedule_period",
-        "samples_per_insert", "target_update_period", "num_action_samples", "epsilon", "epsilon_mean",
-        "epsilon_stddev", "policy_lr", "critic_lr", "dual_lr", "sacq_lr", "sacq_temperature", "init_scale",
-        "eval_every", "eval_episodes"],
-        non_negative=["episode_length", "learner_steps", "learning_starts", "checkpoint_every", "checkpoint_every_s",
-                      "min_scale"],
-        unit_interval=["discount", "retrace_lambda", "sacq_epsilon"])
-    common.check_seeds_and_replay(args)
-
-
 def learner_steps_per_iteration(args: Args) -> int:
+    """K = round(samples_per_insert * num_envs / batch_size) (num_envs new trajectories per iteration),
+    unless --learner-steps sets it."""
     if args.learner_steps > 0:
         return args.learner_steps
     return max(1, round(args.samples_per_insert * args.num_envs / args.batch_size))
@@ -679,54 +771,37 @@ def graph_key(args: Args) -> Args:
     )
 
 
-# ================================================================================================
-# Checkpoints and CSV
-# ================================================================================================
-CHECKPOINT = "checkpoint.msgpack"
-
-
-def save_checkpoint(run_dir, state, meta):
-    """Full state (learner, replay, envs, scheduler, key) + meta in one flax-serialized file,
-    replaced atomically (a crash leaves the previous checkpoint)."""
-    # Leaves in tree order (mjx.Data is not a flax-serializable node); the template restores the tree.
-    leaves = jax.device_get(jax.tree.leaves(state))
-    tree = {"meta": json.dumps(meta), "leaves": {f"{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}}
-    common.atomic_write_bytes(os.path.join(run_dir, CHECKPOINT), flax.serialization.msgpack_serialize(tree))
-
-
-def _read_checkpoint(run_dir):
-    path = os.path.join(run_dir, CHECKPOINT)
-    if not os.path.exists(path) and os.path.exists(os.path.join(run_dir, "config.json")):
-        raise FileNotFoundError(common.no_checkpoint_message(run_dir, "sacx_mjx.py"))
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no checkpoint at {path}: pass a run directory that sacx_mjx.py wrote")
-    try:
-        with open(path, "rb") as f:
-            return path, flax.serialization.msgpack_restore(f.read())
-    except Exception as e:  # msgpack raises several types for a truncated or corrupted file
-        raise ValueError(f"{path} is damaged ({type(e).__name__}); resume from an intact run or start anew") from None
-
-
-def load_meta(run_dir):
-    return json.loads(_read_checkpoint(run_dir)[1]["meta"])
-
-
-def load_checkpoint(run_dir, template):
-    path, tree = _read_checkpoint(run_dir)
-    refs, treedef = jax.tree.flatten(template)
-    leaves = [tree["leaves"][k] for k in sorted(tree["leaves"])]
-    other = "written by another config or version of sacx_mjx.py; start a new run"
-    if len(leaves) != len(refs):
-        raise ValueError(f"{path}: {len(leaves)} arrays, but this config's state has {len(refs)} ({other})")
-    for i, (ref, x) in enumerate(zip(refs, leaves)):
-        if x.shape != ref.shape or x.dtype != ref.dtype:
-            raise ValueError(f"{path}: array {i} is {x.shape} {x.dtype}, expected {ref.shape} {ref.dtype} ({other})")
-    return jax.tree.unflatten(treedef, [jnp.asarray(x) for x in leaves]), json.loads(tree["meta"])
-
-
-# ================================================================================================
+# ===============================================================================================
 # Training loop
-# ================================================================================================
+# ===============================================================================================
+def validate_args(args: Args) -> None:
+    """One-line ValueError for settings that cannot run (before anything is built or written)."""
+    common.check_flags(args, positive=[
+        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "schedule_period",
+        "samples_per_insert", "target_update_period", "num_action_samples", "epsilon", "epsilon_mean",
+        "epsilon_stddev", "policy_lr", "critic_lr", "dual_lr", "sacq_lr", "sacq_temperature", "init_scale",
+        "eval_every", "eval_episodes"],
+        non_negative=["episode_length", "learner_steps", "learning_starts", "checkpoint_every", "checkpoint_every_s",
+                      "min_scale"],
+        unit_interval=["discount", "retrace_lambda", "sacq_epsilon"])
+    common.check_seeds_and_replay(args)
+
+
+def make_env(args: Args):
+    overrides = {"episode_length": args.episode_length} if args.episode_length else {}
+    return envs.make(args.env, **overrides)
+
+
+def make_spec(args: Args, env) -> Spec:
+    intentions = (args.task,) + tuple(args.aux)
+    missing = [t for t in intentions if t not in env.task_names]
+    if missing:
+        raise ValueError(f"unknown task(s) {missing} for env {args.env!r}; its tasks: {env.task_names}")
+    if len(set(intentions)) != len(intentions):
+        raise ValueError(f"intentions must be distinct, got {intentions}")
+    return Spec(env.observation_size, env.action_size, intentions, env.episode_length)
+
+
 def seed_state(state, i: int, num_envs: int):
     """Seed i of a several-seed state, shaped as a one-seed state (what its checkpoint holds)."""
     rest = jax.tree.map(lambda x: x[i:i + 1], {k: v for k, v in state.items() if k != "env"})
@@ -744,15 +819,19 @@ def train(args: Args) -> str:
     from tqdm import tqdm
 
     if args.resume:
-        meta = load_meta(args.resume)
-        args = dataclasses.replace(args_from_config(meta["args"]), total_env_steps=args.total_env_steps,
-                                   checkpoint_every_s=args.checkpoint_every_s, track=args.track, resume=args.resume)
+        path = os.path.join(args.resume, "config.json")
+        if not os.path.exists(path):
+            raise ValueError(f"{args.resume} has no config.json: pass a run directory that sacx_mjx.py wrote")
+        common.latest_checkpoint(args.resume, "sacx_mjx.py")  # none (or the old format): say so before building
+        with open(path) as f:
+            saved = args_from_config(json.load(f))
+        args = dataclasses.replace(saved, total_env_steps=args.total_env_steps, checkpoint_every_s=args.checkpoint_every_s,
+                                   track=args.track, resume=args.resume)
         run_dirs = [args.resume]
     else:
         stamp = int(time.time())
         run_dirs = [os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{args.seed + i}__{stamp}")
                     for i in range(args.num_seeds)]
-        meta = None
     validate_args(args)
     fns = build(graph_key(args))  # unknown env or task -> ValueError, before a run directory is made
     spec, k = fns["spec"], fns["learner_steps"]
@@ -767,19 +846,19 @@ def train(args: Args) -> str:
     steps_per_iter = args.num_envs * args.traj_len  # per seed
     total_iters = math.ceil(args.total_env_steps / steps_per_iter)
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
-    if meta is not None:  # the template is shapes only: no second replay on the device
-        state, meta = load_checkpoint(run_dirs[0], jax.eval_shape(fns["init_state"], keys))
+    if args.resume:  # the template is shapes only: no second replay on the device
+        state, meta = common.restore_checkpoint(run_dirs[0], jax.eval_shape(fns["init_state"], keys), "sacx_mjx.py")
         it, env_steps, episodes = meta["iteration"], meta["env_steps"], [meta["episodes"]]
         wall_offset, rows, eval_key = meta["wall_time"], [meta["eval_rows"]], jnp.asarray(meta["eval_key"], jnp.uint32)
         last_eval = meta["last_eval"]
     else:
-        state = fns["init_state"](keys)
+        # Committed to the device like a restored state, so that a resumed run hits the same compiled code.
+        state = jax.device_put(fns["init_state"](keys), jax.devices()[0])
         it, env_steps, wall_offset, last_eval = 0, 0, 0.0, -1
         episodes, rows = [0] * args.num_seeds, [[] for _ in seed_args]
         eval_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 12345)
         for run_dir, a in zip(run_dirs, seed_args):
-            with open(os.path.join(run_dir, "config.json"), "w") as f:
-                json.dump(dataclasses.asdict(a), f, indent=1)
+            common.atomic_write_text(os.path.join(run_dir, "config.json"), json.dumps(dataclasses.asdict(a), indent=1))
 
     if args.track:  # before the SummaryWriter, so that W&B patches it (CleanRL's order)
         import wandb
@@ -796,8 +875,9 @@ def train(args: Args) -> str:
 
     def checkpoint():
         for i, (run_dir, a) in enumerate(zip(run_dirs, seed_args)):
-            save_checkpoint(
+            common.save_checkpoint(
                 run_dir,
+                it,
                 seed_state(state, i, args.num_envs),
                 {
                     "args": dataclasses.asdict(a),
@@ -849,19 +929,8 @@ def train(args: Args) -> str:
             eval_key, k_e = jax.random.split(eval_key)
             res = common.evaluate_policies(fns["env"], fns["eval_policy"], state["learner"]["policy"], k_e,
                                            args.eval_episodes)
-            for i, (run_dir, w) in enumerate(zip(run_dirs, writers)):
-                row = {
-                    "env_steps": env_steps,
-                    "episodes": episodes[i],
-                    "eval_return_mean": float(res[f"{args.task}_mean"][i]),
-                    "eval_return_std": float(res[f"{args.task}_std"][i]),
-                    "wall_time": round(wall_offset + time.time() - start, 3),
-                }
-                for task in spec.intentions:
-                    w.add_scalar(f"eval/{task}_return_mean", float(res[f"{task}_mean"][i]), env_steps)
-                rows[i].append(row)
-                common.write_learning_curve_csv(os.path.join(run_dir, common.LEARNING_CURVE_CSV), rows[i])
-                w.add_scalar(f"eval/{args.task}_return_std", row["eval_return_std"], env_steps)
+            common.log_learning_curves(run_dirs, writers, rows, res, args.task, spec.intentions, env_steps, episodes,
+                                       wall_offset + time.time() - start)
             last_eval = env_steps
         if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_save[0], args.checkpoint_every_s) \
                 or it == total_iters:
