@@ -428,10 +428,6 @@ def _chunk_bytes(path: str, c: dict) -> bytes:
     return data
 
 
-def bank_size(path: str) -> int:
-    return sum(len(c["episodes"]) for c in _read_manifest(path)["chunks"])
-
-
 def load_bank(path: str, expected_env: str | None = None) -> Bank:
     """The whole bank with stacked params (numpy); refuses a damaged bank or the wrong env."""
     from flax import serialization
