@@ -669,15 +669,27 @@ def _rollout_key(key: jax.Array, i: int | jax.Array) -> jax.Array:
     return jax.random.fold_in(key, i)
 
 
+def _behaviour_features_fn(env) -> Callable:
+    """`env.behaviour_features`, or a function of no features for an env that names none."""
+    if getattr(env, "behaviour_feature_names", ()):
+        return env.behaviour_features
+    return lambda state: jnp.zeros((0,), jnp.float32)
+
+
 @functools.partial(jax.jit, static_argnums=(0, 1, 4))
 def _evaluate_chunk(env, policy_fn, stacked_params, key, num_rollouts):
-    """(returns (S, R, tasks), lengths (S, R)) of S stacked snapshots x R rollouts, one XLA job.
+    """(returns (S, R, tasks), lengths (S, R), features0, feature_sum, feature_sq (S, R, F)) of S
+    stacked snapshots x R rollouts, one XLA job.
 
     Each episode runs the policy mean from `env.reset(key_i)` without auto-reset. Step t
     (1..episode_length) counts, its task rewards added and the length increased, iff the episode
     had not terminated before it: the step whose `done` is set still counts, every later step is
     masked out (with `where`, so NaNs of a diverged, already-finished episode cannot leak). An
     episode whose reset state is already `done` has length 0 and returns 0.
+
+    The behaviour features f_t = `env.behaviour_features` of the states of the counted steps are
+    summed the same way, as f_t - f_0 and (f_t - f_0)^2 with f_0 those of the reset state: shifted
+    sums keep float32's cancellation out of the spread that `_behaviour_descriptors` makes of them.
 
     The scan over time is outermost and the S x R envs step as ONE flat batch inside it. Vmapping a
     whole-episode scan instead makes jax batch the MJX step twice per vmap level (the scan's carry
@@ -690,20 +702,41 @@ def _evaluate_chunk(env, policy_fn, stacked_params, key, num_rollouts):
     state = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_snapshots, *x.shape)).reshape(batch, *x.shape[1:]),
                          jax.vmap(env.reset)(keys))
     act = jax.vmap(jax.vmap(policy_fn, in_axes=(None, 0)))  # snapshot s acts on its own R observations
+    features = jax.vmap(_behaviour_features_fn(env))
+    features0 = features(state)
 
     def body(carry, _):
-        state, alive, returns, length = carry
+        state, alive, returns, length, f_sum, f_sq = carry
         obs = state.obs.reshape(num_snapshots, num_rollouts, *state.obs.shape[1:])
         state = jax.vmap(env.step)(state, act(stacked_params, obs).reshape(batch, -1))
         rewards = jnp.stack([jnp.asarray(state.metrics[t], jnp.float32) for t in env.task_names], axis=-1)
         returns = returns + jnp.where(alive[:, None], rewards, 0.0)
         length = length + alive.astype(jnp.int32)
+        df = jnp.where(alive[:, None], features(state) - features0, 0.0)
+        f_sum, f_sq = f_sum + df, f_sq + df * df
         alive = alive & ~(state.done > 0)
-        return (state, alive, returns, length), None
+        return (state, alive, returns, length, f_sum, f_sq), None
 
-    init = (state, ~(state.done > 0), jnp.zeros((batch, len(env.task_names)), jnp.float32), jnp.zeros(batch, jnp.int32))
-    _, _, returns, length = jax.lax.scan(body, init, None, length=env.episode_length)[0]
-    return returns.reshape(num_snapshots, num_rollouts, -1), length.reshape(num_snapshots, num_rollouts)
+    zeros_f = jnp.zeros_like(features0)
+    init = (state, ~(state.done > 0), jnp.zeros((batch, len(env.task_names)), jnp.float32), jnp.zeros(batch, jnp.int32),
+            zeros_f, zeros_f)
+    _, _, returns, length, f_sum, f_sq = jax.lax.scan(body, init, None, length=env.episode_length)[0]
+    per_rollout = lambda x: x.reshape(num_snapshots, num_rollouts, *x.shape[1:])  # noqa: E731
+    return tuple(per_rollout(x) for x in (returns, length, features0, f_sum, f_sq))
+
+
+def _behaviour_descriptors(features0, f_sum, f_sq, lengths) -> np.ndarray:
+    """(S, 2F) float64: per feature, its mean over every counted step of all R rollouts of a
+    snapshot, then its std (ddof 0) over the same steps, pooled (Chan et al.'s combination of the
+    rollouts' own means and squared deviations). A snapshot without a counted step gets zeros."""
+    n = np.asarray(lengths, np.float64)[..., None]  # (S, R, 1)
+    s1, s2 = np.asarray(f_sum, np.float64), np.asarray(f_sq, np.float64)
+    mean_r = np.asarray(features0, np.float64) + s1 / np.maximum(n, 1)
+    m2_r = np.maximum(s2 - s1 * s1 / np.maximum(n, 1), 0.0)
+    total = np.maximum(n.sum(axis=1), 1)  # (S, 1)
+    mean = (n * mean_r).sum(axis=1) / total
+    m2 = m2_r.sum(axis=1) + (n * (mean_r - mean[:, None]) ** 2).sum(axis=1)
+    return np.concatenate([mean, np.sqrt(m2 / total)], axis=1)
 
 
 def evaluate_policies(
@@ -740,18 +773,21 @@ def evaluate_policies(
       f"{task}_mean", f"{task}_std": (S,) mean and population std (ddof 0) of the episode return
         over the R rollouts, for every task in `env.task_names`;
       "length_mean": (S,) mean episode length in control steps;
-      f"{task}_returns": (S, R) and "lengths": (S, R), the per-rollout values.
+      f"{task}_returns": (S, R) and "lengths": (S, R), the per-rollout values;
+      "behaviour": (S, 2F) the snapshot's behaviour descriptor, from the states alone (never a task
+        reward): the mean of each of the env's F `behaviour_features` over the counted steps of
+        all R rollouts, then each one's std over the same steps: `{name}_mean` for each name in
+        `env.behaviour_feature_names`, then `{name}_std` (F = 0 for an env that names none).
     """
     num_snapshots = _num_snapshots(stacked_params)
     if num_rollouts < 1:
         raise ValueError(f"num_rollouts must be positive, got {num_rollouts}")
     if snapshot_chunk is None:
-        returns, lengths = _evaluate_chunk(env, policy_fn, stacked_params, key, num_rollouts)
-        returns, lengths = np.asarray(returns), np.asarray(lengths)
+        parts = [jax.device_get(_evaluate_chunk(env, policy_fn, stacked_params, key, num_rollouts))]
     else:
         if snapshot_chunk < 1:
             raise ValueError(f"snapshot_chunk must be positive, got {snapshot_chunk}")
-        parts_r, parts_l = [], []
+        parts = []
         for start in range(0, num_snapshots, snapshot_chunk):
             stop = min(start + snapshot_chunk, num_snapshots)
             pad = snapshot_chunk - (stop - start)
@@ -762,10 +798,9 @@ def evaluate_policies(
                     part = jnp.concatenate([jnp.asarray(part), jnp.repeat(jnp.asarray(x[stop - 1 : stop]), pad, axis=0)])
                 return part
 
-            r, l = _evaluate_chunk(env, policy_fn, jax.tree.map(chunk_of, stacked_params), key, num_rollouts)
-            parts_r.append(np.asarray(r)[: stop - start])
-            parts_l.append(np.asarray(l)[: stop - start])
-        returns, lengths = np.concatenate(parts_r), np.concatenate(parts_l)
+            out = _evaluate_chunk(env, policy_fn, jax.tree.map(chunk_of, stacked_params), key, num_rollouts)
+            parts.append([np.asarray(x)[: stop - start] for x in out])
+    returns, lengths, features0, f_sum, f_sq = (np.concatenate(xs) for xs in zip(*parts))
 
     results: dict[str, np.ndarray] = {}
     for k, task in enumerate(env.task_names):
@@ -775,6 +810,7 @@ def evaluate_policies(
     for k, task in enumerate(env.task_names):
         results[f"{task}_returns"] = returns[:, :, k]
     results["lengths"] = lengths
+    results["behaviour"] = _behaviour_descriptors(features0, f_sum, f_sq, lengths)
     return results
 
 
