@@ -22,9 +22,13 @@ Contents, top to bottom:
     and file digests (`save_checkpoint`, `restore_checkpoint`, `latest_checkpoint`)
   - offscreen rendering: is it there, and what to install if not (`offscreen_gl_problem`)
   - batched policy evaluation of a whole snapshot bank (`evaluate_policies`, `rollout`,
-    `evaluate_bank`, which writes a run's emergence timeline)
+    `evaluate_bank`, which writes a run's emergence timeline and behaviour map)
   - smoothing (`exponential_smooth`), the one filter every plot uses
   - emergence timelines, paper Figs 3/4 (`write_timeline_csv`, `read_timeline_csv`, `plot_timeline`)
+  - behaviour maps: each snapshot's behaviour descriptor, their distances, novelty and phases
+    along training, a covering choice of snapshots, a PCA map (`behaviour_distances`, `novelty`,
+    `segment_phases`, `farthest_point_sampling`, `pca_2d`, `write_behaviour_csv`,
+    `read_behaviour_csv`, `plot_behaviour_map`)
   - learning curves, paper Fig 5 (`write_learning_curve_csv`, `log_learning_curves`,
     `read_learning_curve_csv`, `plot_learning_curves`)
   - videos (`rollout_frames`, `write_video`, `montage`, `select_snapshots`, `write_snapshot_videos`)
@@ -990,13 +994,16 @@ def plot_timeline(
     tasks: Sequence[str] | None = None,
     title: str = "",
     sigma: float = SMOOTHING_SIGMA,
+    phases: Sequence[int] | None = None,
 ) -> None:
     """PNG of task return vs. training episodes, one panel per task (paper Figs 3/4).
 
     Each panel: the raw per-snapshot mean (thin, faint), the smoothed mean (line) and a band of
     +- the smoothed std over rollouts, smoothed with `exponential_smooth(., sigma)` over snapshot
     indices; the smoothing is stated in the caption. `tasks` defaults to every task in `results`.
-    Size: `timeline_png_size(len(tasks))` pixels, at most 3 panels per row. Atomic.
+    `phases` (one id per snapshot, `segment_phases`) shades the behaviour phases behind the curves,
+    alternately light and darker grey and numbered, each band reaching halfway to the neighbouring
+    snapshots. Size: `timeline_png_size(len(tasks))` pixels, at most 3 panels per row. Atomic.
     """
     tasks = list(_timeline_tasks(results) if tasks is None else tasks)
     if not tasks:
@@ -1005,6 +1012,12 @@ def plot_timeline(
     order = np.argsort(episodes, kind="stable")
     episodes = episodes[order]
     num_rollouts = next((np.shape(results[f"{t}_returns"])[1] for t in tasks if f"{t}_returns" in results), None)
+    bands = []  # (first episode, last episode, phase id) of each behaviour phase
+    if phases is not None:
+        phases = np.asarray(phases)[order]
+        edges = np.concatenate([episodes[:1], (episodes[1:] + episodes[:-1]) / 2, episodes[-1:]])
+        starts = np.flatnonzero(np.concatenate([[True], phases[1:] != phases[:-1]]))
+        bands = [(edges[a], edges[b], phases[a]) for a, b in zip(starts, [*starts[1:], len(phases)])]
     ncols = min(len(tasks), TIMELINE_MAX_COLS)
     nrows = math.ceil(len(tasks) / TIMELINE_MAX_COLS)
     fig = _new_figure(TIMELINE_PANEL_INCHES[0] * ncols, TIMELINE_PANEL_INCHES[1] * nrows)
@@ -1016,6 +1029,10 @@ def plot_timeline(
         ax.plot(episodes, mean, color="C0", alpha=0.25, linewidth=0.8, label="mean (raw)")
         ax.plot(episodes, smooth_mean, color="C0", linewidth=1.8, label="mean (smoothed)")
         ax.fill_between(episodes, smooth_mean - smooth_std, smooth_mean + smooth_std, color="C0", alpha=0.2, label="± std")
+        for b, (lo, hi, phase) in enumerate(bands):
+            ax.axvspan(lo, hi, color="0.5", alpha=0.08 if b % 2 == 0 else 0.2, linewidth=0, zorder=0)
+            ax.text((lo + hi) / 2, 0.98, str(phase), transform=ax.get_xaxis_transform(), ha="center", va="top",
+                    fontsize="x-small", color="0.35")
         ax.set_title(task)
         ax.set_xlabel("training episodes")
         ax.set_ylabel("episode return")
@@ -1026,9 +1043,190 @@ def plot_timeline(
     rollouts = f"{num_rollouts} rollouts" if num_rollouts else "rollouts"
     fig.suptitle(
         (title + "\n" if title else "")
-        + f"mean ± std over {rollouts} (policy mean); {smoothing_label(sigma, 'snapshots')}",
+        + f"mean ± std over {rollouts} (policy mean); {smoothing_label(sigma, 'snapshots')}"
+        + ("\ngrey bands: behaviour phases, numbered (behaviour.csv)" if bands else ""),
         fontsize="small",
     )
+    _save_png(fig, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Behaviour map: what each snapshot did (`evaluate_policies`' "behaviour" descriptors)
+# ---------------------------------------------------------------------------------------------
+BEHAVIOUR_CSV = "behaviour.csv"
+BEHAVIOUR_MAP_PNG = "behaviour_map.png"
+BEHAVIOUR_MAP_INCHES = (6.0, 5.0)
+"""Fixed size of the behaviour map: 600 x 500 pixels at PLOT_DPI."""
+NOVELTY_THRESHOLD = 0.5
+"""Default novelty (`behaviour_distances` units) above which a snapshot starts a behaviour phase."""
+MIN_PHASE_SNAPSHOTS = 3
+"""Default shortest behaviour phase, in snapshots (`segment_phases`)."""
+
+
+class BehaviourTable(NamedTuple):
+    """A `BEHAVIOUR_CSV` file: one row per snapshot, in bank order."""
+
+    episodes: np.ndarray  # [S] int
+    phases: np.ndarray  # [S] int, `segment_phases`
+    novelty: np.ndarray  # [S] `novelty`, inf for the first snapshot
+    descriptors: np.ndarray  # [S, D]
+    names: list[str]  # [D]
+
+
+def behaviour_descriptor_names(feature_names: Sequence[str]) -> list[str]:
+    """The columns of `evaluate_policies`' "behaviour": every feature's mean, then every one's std."""
+    return [f"{n}_mean" for n in feature_names] + [f"{n}_std" for n in feature_names]
+
+
+def standardise(x: np.ndarray) -> np.ndarray:
+    """(S, D) z-scores of each column over the S rows (ddof 0). A column that does not vary (std at
+    most 1e-6 of its largest magnitude: float32 noise of a constant) becomes 0 instead of noise."""
+    x = np.asarray(x, np.float64)
+    mean, std = x.mean(axis=0), x.std(axis=0)
+    varies = std > 1e-6 * np.abs(x).max(axis=0)
+    return np.where(varies, (x - mean) / np.where(varies, std, 1.0), 0.0)
+
+
+def _standardised(descriptors) -> tuple[np.ndarray, int]:
+    """`standardise`d descriptors and the number of columns that vary (at least 1)."""
+    z = standardise(descriptors)
+    return z, max(1, int(np.any(z != 0, axis=0).sum()))
+
+
+def behaviour_distances(descriptors: np.ndarray) -> np.ndarray:
+    """(S, S) distances between the snapshots' behaviours: Euclidean between `standardise`d
+    descriptors, divided by sqrt(D'), D' the number of columns that vary. So 1 is a difference of
+    one bank-wide std on every dimension (RMS), whatever the number of features (OP3's 60 and
+    JACO's 30 alike), and two snapshots drawn at random from a bank lie about sqrt(2) apart."""
+    z, dims = _standardised(descriptors)
+    sq = np.sum(z * z, axis=1)
+    d2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * z @ z.T, 0.0)
+    np.fill_diagonal(d2, 0.0)
+    return np.sqrt(d2 / dims)
+
+
+def novelty(descriptors: np.ndarray) -> np.ndarray:
+    """(S,) each snapshot's `behaviour_distances` to the nearest EARLIER one (bank order: training
+    episodes); inf for the first, which has none. The standardisation is over the whole bank."""
+    d = behaviour_distances(descriptors)
+    earlier = np.tril(np.ones(d.shape, bool), k=-1)
+    return np.where(earlier, d, np.inf).min(axis=1, initial=np.inf)
+
+
+def segment_phases(descriptors: np.ndarray, threshold: float = NOVELTY_THRESHOLD,
+                   min_length: int = MIN_PHASE_SNAPSHOTS) -> np.ndarray:
+    """(S,) behaviour phase of each snapshot, 0, 1, ... along training (bank order).
+
+    Criterion: snapshot i shows a NEW behaviour iff `novelty`(i) > `threshold`, i.e. it lies
+    farther than `threshold` (`behaviour_distances` units) from every earlier snapshot. A new phase
+    starts at such a snapshot once the current phase holds at least `min_length` snapshots; novel
+    snapshots among a phase's first `min_length` belong to it. So a jump in behaviour gives one
+    boundary where it happens, a drift faster than the threshold gives phases of `min_length`
+    snapshots (not one per snapshot), and a slow drift, each snapshot near one before it, starts
+    none, however far it goes in the end.
+    """
+    if not threshold >= 0:  # NaN too
+        raise ValueError(f"the novelty threshold must be >= 0, got {threshold}")
+    if min_length < 1:
+        raise ValueError(f"min_length must be positive, got {min_length}")
+    phases = np.zeros(len(descriptors), np.int64)
+    phase = start = 0
+    for i, nov in enumerate(novelty(descriptors)):  # the first's is inf, but its phase is 0
+        if nov > threshold and i - start >= min_length:
+            phase, start = phase + 1, i
+        phases[i] = phase
+    return phases
+
+
+def farthest_point_sampling(descriptors: np.ndarray, k: int, exclude: Sequence[int] = (0,)) -> np.ndarray:
+    """(k,) snapshot indices that cover the behaviour space, in the order picked.
+
+    Greedy: each pick is the snapshot farthest (`behaviour_distances`) from its nearest among the
+    excluded and the already picked ones, so the first is the one farthest from the excluded (by
+    default index 0, a bank's initial policy), or with none excluded, from the centre of the
+    descriptors. Excluded snapshots are never picked; ties go to the lower index (deterministic).
+    """
+    z, dims = _standardised(descriptors)
+    exclude = np.asarray(exclude, np.int64)
+    candidates = len(z) - len(np.unique(exclude))
+    if not 0 < k <= candidates:
+        raise ValueError(f"{k} snapshots asked of the {candidates} that can be picked "
+                         f"({len(z)} in the bank, {len(np.unique(exclude))} excluded)")
+    d = behaviour_distances(descriptors)
+    nearest = d[exclude].min(axis=0) if exclude.size else np.sqrt(np.sum(z * z, axis=1) / dims)
+    nearest[exclude] = -np.inf
+    picks = []
+    for _ in range(k):
+        i = int(np.argmax(nearest))
+        picks.append(i)
+        nearest = np.minimum(nearest, d[i])
+        nearest[picks] = -np.inf
+    return np.asarray(picks, np.int64)
+
+
+def pca_2d(descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((S, 2) coordinates, (2,) explained variance fractions) of the `standardise`d descriptors on
+    their first two principal axes (numpy SVD). Each axis's sign puts its largest loading positive,
+    so reruns do not mirror the map; an axis beyond the data's rank is 0."""
+    z = standardise(descriptors)
+    coords, explained = np.zeros((len(z), 2)), np.zeros(2)
+    if z.size == 0 or not z.any():
+        return coords, explained
+    _, sv, vt = np.linalg.svd(z - z.mean(axis=0), full_matrices=False)
+    for a in range(min(2, len(sv))):
+        axis = vt[a] * np.sign(vt[a][np.argmax(np.abs(vt[a]))])
+        coords[:, a] = z @ axis
+        explained[a] = sv[a] ** 2 / np.sum(sv**2)
+    return coords, explained
+
+
+def write_behaviour_csv(path: str | os.PathLike, episodes: Sequence[int], descriptors: np.ndarray,
+                        names: Sequence[str], phases: Sequence[int], novelty_values: Sequence[float]) -> None:
+    """One row per snapshot: episodes, phase, novelty, then the descriptor columns `names`. Atomic."""
+    descriptors = np.asarray(descriptors)
+    if descriptors.shape != (len(episodes), len(names)) or not len(phases) == len(novelty_values) == len(episodes):
+        raise ValueError(f"a behaviour table of {len(episodes)} snapshots x {len(names)} names got descriptors "
+                         f"{descriptors.shape}, {len(phases)} phases and {len(novelty_values)} novelties")
+    atomic_write_text(path, _csv_text(["episodes", "phase", "novelty", *names],
+                                      [np.asarray(episodes), np.asarray(phases), np.asarray(novelty_values, np.float64),
+                                       *descriptors.T]))
+
+
+def read_behaviour_csv(path: str | os.PathLike) -> BehaviourTable:
+    """The `write_behaviour_csv` file at `path`."""
+    columns = _read_csv_columns(path)
+    if list(columns)[:3] != ["episodes", "phase", "novelty"]:
+        raise ValueError(f"{path}: not a behaviour table (its first columns must be episodes, phase, novelty)")
+    names = list(columns)[3:]
+    rows = len(columns["episodes"])
+    return BehaviourTable(columns["episodes"].astype(np.int64), columns["phase"].astype(np.int64), columns["novelty"],
+                          np.stack([columns[n] for n in names], axis=1) if names else np.zeros((rows, 0)), names)
+
+
+def plot_behaviour_map(path: str | os.PathLike, episodes: Sequence[int], descriptors: np.ndarray,
+                       results: Mapping[str, np.ndarray] | None = None, tasks: Sequence[str] = (),
+                       title: str = "") -> None:
+    """PNG of every snapshot's behaviour descriptor on the first two principal axes (`pca_2d`),
+    coloured by training episode and joined in training order, with a star on the snapshot of the
+    highest `{task}_mean` of `results` for each of `tasks`. `BEHAVIOUR_MAP_INCHES` x PLOT_DPI. Atomic."""
+    coords, explained = pca_2d(descriptors)
+    episodes = np.asarray(episodes, np.float64)
+    fig = _new_figure(*BEHAVIOUR_MAP_INCHES)
+    ax = fig.subplots()
+    ax.plot(coords[:, 0], coords[:, 1], color="0.6", linewidth=0.6, zorder=1)
+    points = ax.scatter(coords[:, 0], coords[:, 1], c=episodes, cmap="viridis", s=18, zorder=2)
+    fig.colorbar(points, ax=ax, label="training episodes")
+    for n, task in enumerate(tasks):
+        i = int(np.nanargmax(results[f"{task}_mean"]))
+        ax.scatter(coords[i, 0], coords[i, 1], marker="*", s=260, color=f"C{(n + 1) % 10}", edgecolor="black",
+                   zorder=3, label=f"best {task}: episode {int(episodes[i])}")
+    if tasks:
+        ax.legend(loc="best", fontsize="small")
+    ax.set_xlabel(f"PC 1 ({100 * explained[0]:.0f}% of the variance)")
+    ax.set_ylabel(f"PC 2 ({100 * explained[1]:.0f}% of the variance)")
+    ax.grid(alpha=0.3)
+    ax.set_title((title + "\n" if title else "") + f"behaviour descriptors of {len(episodes)} snapshots "
+                 "(z-scored, PCA); the line joins them in training order", fontsize="small")
     _save_png(fig, path)
 
 
@@ -1342,17 +1540,28 @@ def select_snapshots(
 
 
 def evaluate_bank(run_dir: str, env, bank: Bank, policy_fn: Callable, key: jax.Array, num_rollouts: int,
-                  snapshot_chunk: int = 0, title: str = "") -> dict[str, np.ndarray]:
+                  snapshot_chunk: int = 0, title: str = "", novelty_threshold: float = NOVELTY_THRESHOLD
+                  ) -> dict[str, np.ndarray]:
     """Every snapshot of `bank` on every task of `env` (`evaluate_policies`), written to the run's
-    emergence timeline: `run_dir`/TIMELINE_CSV and TIMELINE_PNG. Returns the results."""
+    emergence timeline, `run_dir`/TIMELINE_CSV and TIMELINE_PNG, and from the same rollouts its
+    behaviour map: BEHAVIOUR_CSV (descriptors, `novelty`, `segment_phases` at `novelty_threshold`)
+    and BEHAVIOUR_MAP_PNG; the phases are shaded on the timeline. Returns the results."""
     t0 = time.time()
     results = evaluate_policies(env, policy_fn, bank.params, key, num_rollouts=num_rollouts,
                                 snapshot_chunk=snapshot_chunk or None)
+    descriptors = results["behaviour"]
+    phases = segment_phases(descriptors, novelty_threshold)
     write_timeline_csv(os.path.join(run_dir, TIMELINE_CSV), bank.episodes, results)
-    plot_timeline(os.path.join(run_dir, TIMELINE_PNG), bank.episodes, results, tasks=env.task_names,
-                  title=f"{title}: {len(bank)} snapshots x {num_rollouts} rollouts")
+    write_behaviour_csv(os.path.join(run_dir, BEHAVIOUR_CSV), bank.episodes, descriptors,
+                        behaviour_descriptor_names(env.behaviour_feature_names), phases, novelty(descriptors))
+    caption = f"{title}: {len(bank)} snapshots x {num_rollouts} rollouts"
+    plot_timeline(os.path.join(run_dir, TIMELINE_PNG), bank.episodes, results, tasks=env.task_names, title=caption,
+                  phases=phases)
+    plot_behaviour_map(os.path.join(run_dir, BEHAVIOUR_MAP_PNG), bank.episodes, descriptors, results, env.task_names,
+                       title=caption)
     print(f"evaluated {len(bank)} snapshots x {num_rollouts} rollouts in {time.time() - t0:.1f} s: "
-          f"{os.path.join(run_dir, TIMELINE_CSV)}, {TIMELINE_PNG}")
+          f"{os.path.join(run_dir, TIMELINE_CSV)}, {TIMELINE_PNG}, {BEHAVIOUR_CSV} ({phases[-1] + 1} behaviour "
+          f"phases at novelty > {novelty_threshold:g}), {BEHAVIOUR_MAP_PNG}")
     return results
 
 
@@ -1430,7 +1639,8 @@ class PlotCurves:
 
 @dataclasses.dataclass
 class PlotTimeline:
-    """Re-plot an emergence timeline from its CSV (paper Figs 3/4)."""
+    """Re-plot an emergence timeline from its CSV (paper Figs 3/4), with the behaviour phases of a
+    behaviour.csv beside it (of the same snapshots) as bands."""
 
     csv: tyro.conf.Positional[str]
     """A timeline CSV, or a run directory holding timeline.csv."""
@@ -1470,7 +1680,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         src = src / TIMELINE_CSV if src.is_dir() else src
         out = args.out or str(src.with_name(TIMELINE_PNG))
         episodes, results = read_timeline_csv(src)
-        plot_timeline(out, episodes, results, tasks=list(args.tasks) or None, title=args.title, sigma=args.sigma)
+        behaviour = src.with_name(BEHAVIOUR_CSV)
+        table = read_behaviour_csv(behaviour) if behaviour.exists() else None
+        phases = table.phases if table is not None and np.array_equal(table.episodes, episodes) else None
+        plot_timeline(out, episodes, results, tasks=list(args.tasks) or None, title=args.title, sigma=args.sigma,
+                      phases=phases)
         print(f"wrote {out}")
 
 

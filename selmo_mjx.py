@@ -168,7 +168,7 @@ class Args:
 
     # -- emergence timelines and videos (paper Figs 3, 4) --
     evaluate: Optional[str] = None
-    """Evaluate the bank of this run directory (timeline.csv/png, videos) instead of training."""
+    """Evaluate the bank of this run directory (timeline.csv/png, behaviour map, videos) instead of training."""
     evaluate_at_end: bool = True
     """Evaluate the whole bank when training ends (as --evaluate does)."""
     eval_rollouts: int = 20
@@ -183,13 +183,15 @@ class Args:
     """Snapshots to film by episode count (nearest); with --video-best-on empty too: first, middle, last."""
     video_best_on: tuple[str, ...] = ()
     """Also film the snapshot with the best mean return on each of these tasks."""
+    behaviour_novelty_threshold: float = common.NOVELTY_THRESHOLD
+    """A snapshot whose behaviour lies farther than this from every earlier one starts a phase (RMS z-score; `common.segment_phases`)."""
 
 
 # Flags of `Args` a resumed run may change without changing the computation.
 RUN_LENGTH_FLAGS = ("total_episodes", "max_iterations", "stop_after_s", "checkpoint_every", "checkpoint_every_s", "track")
 # Flags that change what is evaluated or filmed, never the training computation.
 EVAL_FLAGS = ("evaluate", "evaluate_at_end", "eval_rollouts", "eval_snapshot_chunk", "eval_every_snapshots",
-              "capture_video", "video_at_episodes", "video_best_on")
+              "capture_video", "video_at_episodes", "video_best_on", "behaviour_novelty_threshold")
 
 
 # =============================================================================================
@@ -1005,7 +1007,7 @@ def validate_args(args: Args) -> None:
         "samples_per_insert", "model_lr", "policy_lr", "critic_lr", "dual_lr", "eta_r", "epsilon", "epsilon_mean",
         "epsilon_stddev", "policy_init_scale"],
         non_negative=["max_iterations", "checkpoint_every", "checkpoint_every_s", "stop_after_s", "eval_snapshot_chunk",
-                      "eval_every_snapshots", "policy_steps_ratio"],
+                      "eval_every_snapshots", "policy_steps_ratio", "behaviour_novelty_threshold"],
         unit_interval=["discount", "retrace_lambda"])
     if args.batch_size > min(args.model_replay_size, args.policy_replay_size):
         raise ValueError(f"--batch-size {args.batch_size} exceeds a replay size "
@@ -1104,13 +1106,14 @@ def evaluate_snapshots(env, obs_bounds, params, key, num_rollouts: int, snapshot
 
 
 def evaluate_run(run_dir: str, args: Args) -> dict:
-    """Evaluate a run's whole bank: writes timeline.csv, timeline.png (and videos) into run_dir."""
+    """Evaluate a run's whole bank: writes timeline.csv/png, behaviour.csv, behaviour_map.png (and videos) into run_dir."""
     bank = load_bank(os.path.join(run_dir, "bank"))
     saved = dataclasses.replace(args_from_config(bank.config), num_devices=0)  # evaluation runs on one device
     env, _ = get_learner(saved)  # the training run's env object: its compiled evaluator is reused
     policy_fn = mean_policy_fn(bank.obs_bounds)
     results = common.evaluate_bank(run_dir, env, bank, policy_fn, jax.random.PRNGKey(saved.seed), args.eval_rollouts,
-                                   args.eval_snapshot_chunk, title=f"SelMo {bank.env}")
+                                   args.eval_snapshot_chunk, title=f"SelMo {bank.env}",
+                                   novelty_threshold=args.behaviour_novelty_threshold)
     if args.capture_video:
         common.write_snapshot_videos(run_dir, env, bank, results, policy_fn, args.video_at_episodes, args.video_best_on)
     return results

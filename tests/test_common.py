@@ -185,6 +185,22 @@ def test_op3_masking_matches_a_recorded_rollout(op3, bank, full):
         np.testing.assert_allclose(full[f"{task}_returns"][j, i], traj["rewards"][task][1 : n + 1].sum(), rtol=1e-4, atol=1e-6)
 
 
+def test_op3_descriptors_separate_constant_action_policies(op3, bank):
+    """Two pairs of snapshots that hold opposite constant joint targets (w = 0, b = +-1.2 s for a
+    fixed sign pattern s, each pair's two 0.02 apart) are far apart in behaviour space between the
+    pairs and close within them; the chunk-of-2 evaluator of `full` serves them."""
+    signs = np.where(np.arange(op3.action_size) % 2, 1.0, -1.0)
+    b = np.stack([1.2 * signs, 1.2 * signs + 0.02, -1.2 * signs, -1.2 * signs + 0.02]).astype(np.float32)
+    held = {"w": jnp.zeros((4, *bank["w"].shape[1:]), bank["w"].dtype), "b": jnp.asarray(b)}
+    res = common.evaluate_policies(op3, linear_policy, held, KEY, NUM_ROLLOUTS, snapshot_chunk=2)
+    assert res["behaviour"].shape == (4, 2 * len(op3.behaviour_feature_names)) == (4, 60)
+    assert np.all(np.isfinite(res["behaviour"]))
+    d = common.behaviour_distances(res["behaviour"])
+    within, between = max(d[0, 1], d[2, 3]), d[:2, 2:].min()
+    assert between > 4 * within, (within, between)  # 1.96 vs 0.39 when written
+    assert sorted(common.farthest_point_sampling(res["behaviour"], 2, exclude=()) // 2) == [0, 1]
+
+
 @pytest.fixture(scope="module")
 def frames(op3, bank, offscreen_gl):
     return common.rollout_frames(
