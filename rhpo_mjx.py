@@ -2,6 +2,7 @@
 Behaviour", Fig 5; Wulfmeier et al. 2019, "Regularized Hierarchical Policy Optimization").
 
     python rhpo_mjx.py --bank runs/jaco__selmo__1__1700000000 --phase mid      # 5 mid snapshots
+    python rhpo_mjx.py --bank runs/jaco__selmo__1__1700000000 --phase auto     # 5 distinct behaviours
     python rhpo_mjx.py --phase none                                            # no-skill baseline
     python rhpo_mjx.py --bank runs/jaco__selmo__1__1700000000 --num-seeds 5    # seeds 1-5 in one process
     python rhpo_mjx.py --resume runs/jaco__rhpo_mid__1__1700000001            # continue exactly
@@ -11,7 +12,8 @@ Policy (a mixture of K + 1 diagonal Gaussians under a state-dependent categorica
     pi(a|s) = sum_c w_c(s) N(a; mu_c(s), sigma_c(s)),   w(s) = softmax(high_level(s))
     log pi(a|s) = logsumexp_c [log w_c(s) + log N(a; mu_c(s), sigma_c(s))]
   component 0      : the task component, SelMo's policy architecture, randomly initialised, trained;
-  components 1..K  : K = --num-skills frozen snapshots drawn (seeded) from a SelMo bank interval;
+  components 1..K  : K = --num-skills frozen snapshots drawn (seeded) from a SelMo bank interval,
+                     or with `--phase auto` the K that cover the bank's behaviour space;
                      their parameters live in `TrainState.frozen`, are never an argument of a
                      gradient nor part of an optimiser state, and their outputs pass stop_gradient.
   high level       : its own MLP on the observation -> K + 1 logits (near uniform at init).
@@ -96,8 +98,8 @@ class Args:
     # -- skills --
     bank: Optional[str] = None
     """SelMo snapshot bank: a selmo_mjx.py run directory, its bank/ folder or manifest.json (not with --phase none)."""
-    phase: Literal["early", "mid", "late", "none"] = "mid"
-    """Interval of the bank the K skills are drawn from; none = no skills (plain MPO baseline)."""
+    phase: Literal["early", "mid", "late", "auto", "none"] = "mid"
+    """Interval of the bank the K skills are drawn from; auto = its K most distinct behaviours; none = no skills (plain MPO)."""
     early: tuple[int, int] = (0, 10_000)
     """Episode interval [lo, hi) of the early phase (paper: up to 10K episodes)."""
     mid: tuple[int, int] = (10_000, 20_000)
@@ -107,7 +109,7 @@ class Args:
     num_skills: int = 5
     """K frozen snapshots, drawn uniformly without replacement from the interval (paper: 5)."""
     skill_seed: Optional[int] = None
-    """Seed of the snapshot draw; None = --seed (each seed of a study gets its own 5 skills)."""
+    """Seed of the snapshot draw; None = --seed (each seed of a study gets its own 5 skills; auto draws nothing)."""
     allow_partial_interval: bool = False
     """Accept a bank whose last snapshot lies before the interval's end (draw from what exists)."""
 
@@ -840,8 +842,14 @@ def resolve_bank_path(path: str) -> str:
     return path
 
 
-def phase_interval(args: Args) -> tuple[int, int]:
-    return tuple(getattr(args, args.phase))
+def _snapshot_scales(cfg: dict) -> tuple[float, float]:
+    """The snapshots' Gaussian-head constants (init_scale, min_scale) from their bank's config."""
+    return float(cfg.get("policy_init_scale", 0.7)), float(cfg.get("policy_min_scale", 1e-6))
+
+
+def phase_interval(args: Args) -> Optional[tuple[int, int]]:
+    """The episode interval of --phase early, mid or late; None for auto and none."""
+    return tuple(getattr(args, args.phase)) if args.phase in ("early", "mid", "late") else None
 
 
 def select_snapshots(episodes: np.ndarray, interval: tuple[int, int], k: int, seed: int,
@@ -866,6 +874,38 @@ def select_snapshots(episodes: np.ndarray, interval: tuple[int, int], k: int, se
     return np.sort(rng.choice(inside, size=k, replace=False))
 
 
+def auto_skill_indices(episodes: np.ndarray, descriptors: np.ndarray, k: int) -> np.ndarray:
+    """K bank positions whose behaviours cover the bank's (`--phase auto`), sorted: farthest-point
+    sampling of the snapshots' behaviour descriptors (`common.farthest_point_sampling`), the first
+    pick the snapshot farthest from the initial policy, which is never picked itself (episode 0)."""
+    initial = np.flatnonzero(np.asarray(episodes) == 0)
+    return np.sort(common.farthest_point_sampling(descriptors, k, exclude=initial))
+
+
+def bank_behaviour(path: str, bank: common.Bank, args: Args) -> np.ndarray:
+    """[S, 2F] behaviour descriptors of the bank at `path`: the behaviour.csv that selmo_mjx.py's
+    evaluation wrote beside it, if it holds these snapshots; else evaluated here (common's protocol,
+    the SelMo run's seed and rollouts, on this run's env), which says so in one line."""
+    csv_path = os.path.join(os.path.dirname(os.path.abspath(path)), common.BEHAVIOUR_CSV)
+    found = os.path.exists(csv_path)
+    if found:
+        table = common.read_behaviour_csv(csv_path)
+        if np.array_equal(table.episodes, bank.episodes):
+            return table.descriptors
+    cfg = bank.config or {}
+    rollouts = int(cfg.get("eval_rollouts", 20))
+    print(f"{csv_path} {'holds other snapshots' if found else 'not found'}: evaluating {len(bank)} snapshots x "
+          f"{rollouts} rollouts for their behaviour (selmo_mjx.py --evaluate RUN writes it for reuse)", file=sys.stderr)
+    bounds = (jnp.asarray(bank.obs_low), jnp.asarray(bank.obs_high))
+    scales = _snapshot_scales(cfg)
+
+    def policy(params, obs):  # the snapshot's clipped mean, as selmo_mjx.py evaluates it
+        return jnp.clip(snapshot_apply(params, obs, bounds, *scales)[0], -1.0, 1.0)
+
+    return common.evaluate_policies(make_env(args), policy, bank.params, jax.random.PRNGKey(int(cfg.get("seed", 1))),
+                                    rollouts, snapshot_chunk=cfg.get("eval_snapshot_chunk") or None)["behaviour"]
+
+
 def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
     """The K frozen snapshots of `args` (none for --phase none); one-line errors for a missing,
     damaged, wrong-env or wrong-shape bank and a too-short interval."""
@@ -887,13 +927,19 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
     if out_dim != act_size or in_dim != obs_size:
         raise ValueError(f"snapshot bank {path} holds policies for obs {in_dim} / actions {out_dim}, "
                          f"env {args.env!r} has obs {obs_size} / actions {act_size}")
-    seed = args.seed if args.skill_seed is None else args.skill_seed
-    idx = select_snapshots(bank.episodes, phase_interval(args), args.num_skills, seed, args.allow_partial_interval)
+    if args.phase == "auto":
+        later = int(np.sum(bank.episodes != 0))  # checked before an evaluation of the bank
+        if later < args.num_skills:
+            raise ValueError(f"snapshot bank has {later} snapshots besides the initial policy, "
+                             f"--num-skills {args.num_skills} needs at least {args.num_skills}")
+        idx = auto_skill_indices(bank.episodes, bank_behaviour(path, bank, args), args.num_skills)
+    else:
+        seed = args.seed if args.skill_seed is None else args.skill_seed
+        idx = select_snapshots(bank.episodes, phase_interval(args), args.num_skills, seed, args.allow_partial_interval)
     params = jax.tree.map(lambda x: np.asarray(x)[idx], bank.params)
-    cfg = bank.config or {}
     return Skills(params, tuple(int(i) for i in idx), tuple(int(bank.episodes[i]) for i in idx),
                   np.asarray(bank.obs_low, np.float32), np.asarray(bank.obs_high, np.float32),
-                  float(cfg.get("policy_init_scale", 0.7)), float(cfg.get("policy_min_scale", 1e-6)), path)
+                  *_snapshot_scales(bank.config or {}), path)
 
 
 # =============================================================================================
@@ -983,7 +1029,10 @@ def train(args: Args, progress: bool = True) -> str:
     env = make_env(args)  # unknown env / bad override -> ValueError
     # Each seed as a run of its own: its config (what a resume of its directory reads) and skills.
     seed_args = [dataclasses.replace(args, seed=args.seed + i, num_seeds=1) for i in range(args.num_seeds)]
-    skills = [load_skills(a, env.observation_size, env.action_size) for a in seed_args]
+    if args.phase == "auto":  # the same skills for every seed: chosen (maybe evaluating the bank) once
+        skills = [load_skills(args, env.observation_size, env.action_size)] * args.num_seeds
+    else:
+        skills = [load_skills(a, env.observation_size, env.action_size) for a in seed_args]
     spec = make_spec(args, env, skills[0])
     fns = build(args, spec)
     if resuming:
@@ -998,8 +1047,7 @@ def train(args: Args, progress: bool = True) -> str:
             os.makedirs(run_dir)
             common.atomic_write_text(os.path.join(run_dir, "config.json"), json.dumps(dataclasses.asdict(a), indent=2))
             common.atomic_write_text(os.path.join(run_dir, "skills.json"), json.dumps(dict(
-                bank=sk.bank_path and os.path.abspath(sk.bank_path), phase=args.phase,
-                interval=list(phase_interval(args)) if args.phase != "none" else None,
+                bank=sk.bank_path and os.path.abspath(sk.bank_path), phase=args.phase, interval=phase_interval(args),
                 indices=list(sk.indices), episodes=list(sk.episodes), digest=_tree_digest(sk.params)), indent=2))
     config = {k: v for k, v in dataclasses.asdict(args).items() if k != "resume"}
 

@@ -187,6 +187,55 @@ def test_load_skills_from_bank_and_run_dir(bank):
         rh.load_skills(args, OBS, ACT + 1)
 
 
+def _planted_behaviours(labels, seed=0):
+    """Behaviour descriptors of snapshots in planted clusters, one per label (0: the initial policy's)."""
+    centres = 3.0 * np.eye(6)[: max(labels) + 1]
+    return centres[labels] + np.random.default_rng(seed).normal(0.0, 0.1, (len(labels), 6))
+
+
+def _write_behaviour(run_dir, episodes, descriptors):
+    """The behaviour.csv that selmo_mjx.py's evaluation writes beside a run's bank."""
+    common.write_behaviour_csv(os.path.join(run_dir, common.BEHAVIOUR_CSV), episodes, descriptors,
+                               [f"f{i}_mean" for i in range(descriptors.shape[1])], common.segment_phases(descriptors),
+                               common.novelty(descriptors))
+
+
+def test_auto_phase_picks_one_skill_per_planted_behaviour(tmp_path, capsys, monkeypatch):
+    run = tmp_path / "selmo_run"
+    _write_bank(run / "bank", n=13)
+    labels = np.r_[0, np.tile([1, 2, 3, 4], 3)]  # four behaviours, each recurring along training
+    descriptors = _planted_behaviours(labels)
+    _write_behaviour(run, np.arange(13) * 100, descriptors)
+    args = rh.Args(bank=str(run), phase="auto", num_skills=4)
+    skills = rh.load_skills(args, OBS, ACT)
+    assert 0 not in skills.indices and sorted(labels[list(skills.indices)]) == [1, 2, 3, 4]
+    assert list(skills.indices) == sorted(skills.indices) and skills.episodes == tuple(100 * i for i in skills.indices)
+    assert capsys.readouterr().err == ""  # read from behaviour.csv: nothing evaluated
+
+    # Without a behaviour.csv of these snapshots the bank is evaluated (here a stand-in), in one line each.
+    calls = []
+
+    def evaluate(env, policy_fn, params, key, num_rollouts, snapshot_chunk=None):
+        calls.append((len(jax.tree.leaves(params)[0]), num_rollouts, env.task_names))
+        return {"behaviour": descriptors}
+
+    monkeypatch.setattr(common, "evaluate_policies", evaluate)
+    _write_behaviour(run, np.arange(13) * 50, descriptors)  # another bank's episodes
+    assert rh.load_skills(args, OBS, ACT).indices == skills.indices
+    os.remove(run / common.BEHAVIOUR_CSV)
+    assert rh.load_skills(args, OBS, ACT).indices == skills.indices
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and err[0].endswith("selmo_run/behaviour.csv holds other snapshots: evaluating 13 snapshots x "
+                                              "20 rollouts for their behaviour (selmo_mjx.py --evaluate RUN writes it for reuse)")
+    assert "behaviour.csv not found: evaluating 13 snapshots" in err[1]
+    assert [c[:2] for c in calls] == [(13, 20)] * 2 and "lift_red" in calls[0][2]
+    with pytest.raises(ValueError, match="12 snapshots besides the initial policy, --num-skills 13 needs at least 13"):
+        rh.load_skills(dataclasses.replace(args, num_skills=13), OBS, ACT)
+    assert len(calls) == 2  # refused before evaluating
+    with pytest.raises(ValueError, match="--phase auto needs --bank"):
+        rh.load_skills(dataclasses.replace(args, bank=None), OBS, ACT)
+
+
 def test_wrong_env_and_damaged_bank_refused(tmp_path, capsys):
     op3 = _write_bank(tmp_path / "op3_bank", env="op3", n=3)
     with pytest.raises(ValueError, match="'op3'"):
@@ -312,3 +361,21 @@ def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full
     strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]  # noqa: E731
     assert strip(host_a["rows"]) == strip(host_b["rows"])
     assert [r["episodes"] for r in host_c["rows"]] == [r["episodes"] for r in host_a["rows"]]
+
+
+def test_auto_run_records_its_skills_as_the_other_phases_do(tmp_path, capsys):
+    """A tiny --phase auto run (the compiled functions of the one-seed runs above serve it): the
+    chosen bank positions and their episodes go to skills.json, the config and the log."""
+    run = tmp_path / "selmo_run"
+    _write_bank(run / "bank", n=7)
+    labels = np.array([0, 1, 1, 2, 2, 1, 2])
+    _write_behaviour(run, np.arange(7) * 100, _planted_behaviours(labels))
+    run_dir = rh.train(_tiny(tmp_path, str(run), phase="auto"), progress=False)
+    assert os.path.basename(run_dir).startswith("jaco__rhpo_auto__1__")
+    with open(os.path.join(run_dir, "skills.json")) as f:
+        meta = json.load(f)
+    with open(os.path.join(run_dir, "config.json")) as f:
+        assert json.load(f)["phase"] == "auto"
+    assert meta["phase"] == "auto" and meta["interval"] is None
+    assert sorted(labels[meta["indices"]]) == [1, 2] and meta["episodes"] == [100 * i for i in meta["indices"]]
+    assert f"phase auto, skills at episodes {meta['episodes']}" in capsys.readouterr().err
