@@ -1216,10 +1216,10 @@ def plot_behaviour_map(path: str | os.PathLike, episodes: Sequence[int], descrip
     ax.plot(coords[:, 0], coords[:, 1], color="0.6", linewidth=0.6, zorder=1)
     points = ax.scatter(coords[:, 0], coords[:, 1], c=episodes, cmap="viridis", s=18, zorder=2)
     fig.colorbar(points, ax=ax, label="training episodes")
-    for n, task in enumerate(tasks):
+    for n, task in enumerate(tasks):  # each star smaller than the last: stars on one snapshot nest
         i = int(np.nanargmax(results[f"{task}_mean"]))
-        ax.scatter(coords[i, 0], coords[i, 1], marker="*", s=260, color=f"C{(n + 1) % 10}", edgecolor="black",
-                   zorder=3, label=f"best {task}: episode {int(episodes[i])}")
+        ax.scatter(coords[i, 0], coords[i, 1], marker="*", s=320 * 0.7**n, color=f"C{(n + 1) % 10}", edgecolor="black",
+                   zorder=3 + n, label=f"best {task}: episode {int(episodes[i])}")
     if tasks:
         ax.legend(loc="best", fontsize="small")
     ax.set_xlabel(f"PC 1 ({100 * explained[0]:.0f}% of the variance)")

@@ -448,6 +448,9 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
         np.testing.assert_allclose(results[f"{t}_mean"][1], alone[f"{t}_mean"][0], rtol=1e-5, atol=1e-6)
     assert np.all((results["length_mean"] >= 1) & (results["length_mean"] <= args.episode_length))
     assert os.path.getsize(os.path.join(full, common.TIMELINE_PNG)) > 0
+    behaviour = common.read_behaviour_csv(os.path.join(full, common.BEHAVIOUR_CSV))  # from the same rollouts
+    np.testing.assert_array_equal(behaviour.episodes, bank.episodes)
+    assert behaviour.descriptors.shape == (len(bank), 60) and os.path.getsize(os.path.join(full, common.BEHAVIOUR_MAP_PNG)) > 0
 
     # A damaged checkpoint is refused with one clear line (and through the CLI as SystemExit).
     data_files = sorted(glob.glob(os.path.join(part, "checkpoints", "4", "state", "**", "d", "*"), recursive=True),
