@@ -290,6 +290,50 @@ def quiet_third_party(log_path: str | None = None) -> Callable[[], None]:
     return undo
 
 
+# What an iteration of selmo_mjx.py costs on a 2-core CPU (jaxlib 0.10.2), measured:
+#  - OP3 at the default size (1024 envs x 50 steps, 512 + 512 updates of B = 64 x T = 50), the
+#    README's 2026-12-17 run: 15 min 40 s for the first iteration (940 s), after a 79 s compile.
+#  - OP3's collect alone, 2026-12-18: 64 envs x 50 steps with 1 + 1 updates (--samples-per-insert 1)
+#    took 8.0-10.1 s per iteration, ~400 env steps/s, with another test run on the same 2 cores.
+#  - JACO's env alone (BENCHMARKS.md, bench_envs at 32 envs, 2026-12-17): ~480 control steps/s.
+# The learner's share is the rest of the 940 s: (940 - 51,200 / 400) / 1024 = 0.793 s per update
+# of 64 x 50 transitions. A size is scaled from these by its env steps and by its updates x B x T;
+# JACO's learner takes OP3's update cost (its networks differ only in input and output widths).
+# Check, 2026-12-18: selmo's OP3 quick look (`selmo_mjx.QUICK_LOOK`) scales to 59 s per iteration and measured 81-86 s
+# per iteration while another test run shared the 2 cores (load average 3.4).
+CPU_ENV_STEPS_PER_S = {"op3": 400.0, "jaco": 480.0}
+CPU_UPDATE_S = 0.793  # one model or policy update of 64 trajectories x 50 steps
+CPU_MEASURED_CORES = 2
+
+
+def cpu_iteration_s(env_name: str, num_envs: int, traj_len: int, updates: int, batch_size: int) -> float:
+    """Seconds per iteration on 2 CPU cores, scaled from the measurements above."""
+    env_s = num_envs * traj_len / CPU_ENV_STEPS_PER_S.get(env_name, CPU_ENV_STEPS_PER_S["op3"])
+    return env_s + updates * (batch_size / 64) * (traj_len / 50) * CPU_UPDATE_S
+
+
+def duration_text(s: float) -> str:
+    s = round(s)
+    if s < 90:
+        return f"{s:.0f} s"
+    if s < 5400:
+        return f"{s // 60:.0f} min {s % 60:.0f} s"
+    return f"{s / 3600:.1f} h" if s < 172800 else f"{s / 86400:.1f} days"
+
+
+def cpu_expectation(command: str, iterations: int, quick_flags: dict, warning: str, iteration_s: float,
+                    quick_iteration_s: float) -> str:
+    """Two lines for a run about to compile on a CPU: an iteration's time (`iteration_s`) and the
+    run's (`iterations` of them, once episodes are full length), then `python COMMAND QUICK_FLAGS`,
+    a run small enough to watch. `warning` is appended to the first line."""
+    flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in quick_flags.items())
+    return (f"CPU ({os.cpu_count()} cores): an iteration of this size takes about {duration_text(iteration_s)} on "
+            f"{CPU_MEASURED_CORES} cores (measured at the default size, scaled), the episode count moves when one "
+            f"ends, and this run needs up to {iterations} iterations ({duration_text(iterations * iteration_s)}) once "
+            f"episodes are full length{warning}.\n"
+            f"For a quick look on a CPU: python {command} {flags} (about {duration_text(quick_iteration_s)} per iteration)")
+
+
 # ---------------------------------------------------------------------------------------------
 # Snapshot bank: a directory of stacked-parameter chunks and one atomically replaced manifest
 # ---------------------------------------------------------------------------------------------

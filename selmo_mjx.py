@@ -1224,7 +1224,7 @@ def train(args: Args, progress: bool = True) -> str:
             writer.add_scalar("charts/episodes", host["episodes"], it)
             writer.add_scalar("charts/env_steps", host["env_steps"], it)
             sps = args.num_envs * args.traj_len / dt
-            # The two learners apart: their summed rate, logged until 2026-12-17, was misread as each one's.
+            # Each learner's own rate: their sum is neither one's.
             model_ups, policy_ups = float(metrics["perf/model_updates"]) / dt, float(metrics["perf/policy_updates"]) / dt
             writer.add_scalar("perf/env_steps_per_s", sps, it)
             writer.add_scalar("perf/model_updates_per_s", model_ups, it)
@@ -1262,57 +1262,23 @@ def train(args: Args, progress: bool = True) -> str:
     return run_dir
 
 
-# What an iteration costs on a 2-core CPU (jaxlib 0.10.2), measured:
-#  - OP3 at the default size (1024 envs x 50 steps, 512 + 512 updates of B = 64 x T = 50), the
-#    README's 2026-12-17 run: 15 min 40 s for the first iteration (940 s), after a 79 s compile.
-#  - OP3's collect alone, 2026-12-18: 64 envs x 50 steps with 1 + 1 updates (--samples-per-insert 1)
-#    took 8.0-10.1 s per iteration, ~400 env steps/s, with another test run on the same 2 cores.
-#  - JACO's env alone (BENCHMARKS.md, bench_envs at 32 envs, 2026-12-17): ~480 control steps/s.
-# The learner's share is the rest of the 940 s: (940 - 51,200 / 400) / 1024 = 0.793 s per update
-# of 64 x 50 transitions. A size is scaled from these by its env steps and by its updates x B x T;
-# JACO's learner takes OP3's update cost (its networks differ only in input and output widths).
-# Check, 2026-12-18: the OP3 quick look below scales to 59 s per iteration and measured 81-86 s
-# per iteration while another test run shared the 2 cores (load average 3.4).
-CPU_ENV_STEPS_PER_S = {"op3": 400.0, "jaco": 480.0}
-CPU_UPDATE_S = 0.793  # one model or policy update of 64 trajectories x 50 steps
-CPU_MEASURED_CORES = 2
 # A run small enough to watch on a CPU; JACO at 32 envs, below the size that hangs (README, Known problem).
 QUICK_LOOK = dict(num_envs=64, total_episodes=2000, model_replay_size=4096, policy_replay_size=4096)
 QUICK_LOOK_ENVS = {"jaco": 32}
 
 
-def cpu_iteration_s(env_name: str, num_envs: int, traj_len: int, updates: int, batch_size: int) -> float:
-    """Seconds per iteration on 2 CPU cores, scaled from the measurements above."""
-    env_s = num_envs * traj_len / CPU_ENV_STEPS_PER_S.get(env_name, CPU_ENV_STEPS_PER_S["op3"])
-    return env_s + updates * (batch_size / 64) * (traj_len / 50) * CPU_UPDATE_S
-
-
-def _duration(s: float) -> str:
-    s = round(s)
-    if s < 90:
-        return f"{s:.0f} s"
-    if s < 5400:
-        return f"{s // 60:.0f} min {s % 60:.0f} s"
-    return f"{s / 3600:.1f} h" if s < 172800 else f"{s / 86400:.1f} days"
-
-
 def cpu_expectation(args: Args, episode_length: int, k_model: int, k_policy: int) -> str:
-    """Two lines, printed before compiling on a CPU: what an iteration and the run will take, and
-    the flags of a quick look."""
-    it_s = cpu_iteration_s(args.env, args.num_envs, args.traj_len, k_model + k_policy, args.batch_size)
+    """Two lines, printed before compiling on a CPU: what an iteration and the run will take
+    (`common.cpu_iteration_s`), and the flags of a quick look."""
     iterations = math.ceil(args.total_episodes * episode_length / (args.num_envs * args.traj_len))
     quick = {**QUICK_LOOK, "num_envs": QUICK_LOOK_ENVS.get(args.env, QUICK_LOOK["num_envs"])}
     q = Args(env=args.env, **quick)
-    quick_s = cpu_iteration_s(q.env, q.num_envs, q.traj_len, sum(learner_steps(q)), q.batch_size)
-    flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in quick.items())
     hang = ("; JACO above 32 envs has hung on 2 cores (README, Known problem)"
             if args.env == "jaco" and args.num_envs > 32 else "")
-    return (f"CPU ({os.cpu_count()} cores): an iteration of this size takes about {_duration(it_s)} on "
-            f"{CPU_MEASURED_CORES} cores (measured at the default size, scaled), the episode count moves when one "
-            f"ends, and this run needs up to {iterations} iterations ({_duration(iterations * it_s)}) once episodes "
-            f"are full length{hang}.\n"
-            f"For a quick look on a CPU: python selmo_mjx.py --env {args.env} {flags} "
-            f"(about {_duration(quick_s)} per iteration)")
+    return common.cpu_expectation(
+        f"selmo_mjx.py --env {args.env}", iterations, quick, hang,
+        iteration_s=common.cpu_iteration_s(args.env, args.num_envs, args.traj_len, k_model + k_policy, args.batch_size),
+        quick_iteration_s=common.cpu_iteration_s(q.env, q.num_envs, q.traj_len, sum(learner_steps(q)), q.batch_size))
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
