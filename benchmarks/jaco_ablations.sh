@@ -7,11 +7,11 @@
 #   bash benchmarks/jaco_ablations.sh status            one line per run (benchmarks/ablation_summary.py)
 #   bash benchmarks/jaco_ablations.sh pack DIR          scalars, timelines, configs and logs into DIR/ablations.tgz
 #
-# CONFIGs, each one change against today's defaults or the earlier ones:
+# CONFIGs, each one change against the current defaults or the earlier ones:
 #   before    the earlier defaults: wide observation bounds, acme's stddev dual (1e-6, softplus(1000))
 #   bounds    only the reach bounds (acme's stddev dual)
 #   stddev    only the stddev dual that can move (wide bounds)
-#   all       today's defaults: reach bounds and the stddev dual
+#   all       the current defaults: reach bounds and the stddev dual
 #   no_touch  all, with the fingertip touch readings left out of the curiosity reward
 #   ratio2    all, with 2 policy steps per model step (each D_pi label drawn about twice as often)
 #
