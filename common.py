@@ -299,8 +299,8 @@ def quiet_third_party(log_path: str | None = None) -> Callable[[], None]:
 # The learner's share is the rest of the 940 s: (940 - 51,200 / 400) / 1024 = 0.793 s per update
 # of 64 x 50 transitions. A size is scaled from these by its env steps and by its updates x B x T;
 # JACO's learner takes OP3's update cost (its networks differ only in input and output widths).
-# Check, 2026-12-18: selmo's OP3 quick look (`selmo_mjx.QUICK_LOOK`) scales to 59 s per iteration and measured 81-86 s
-# per iteration while another test run shared the 2 cores (load average 3.4).
+# Check, 2026-12-18: selmo's OP3 quick look (`selmo_mjx.QUICK_LOOK`) scales to 59 s per iteration
+# and measured 81-86 s per iteration while another test run shared the 2 cores (load average 3.4).
 CPU_ENV_STEPS_PER_S = {"op3": 400.0, "jaco": 480.0}
 CPU_UPDATE_S = 0.793  # one model or policy update of 64 trajectories x 50 steps
 CPU_MEASURED_CORES = 2
