@@ -117,6 +117,12 @@ class Args:
     """err^2 is the mean over state dimensions (True) or their sum (False)."""
     reward_exclude: tuple[str, ...] = ()
     """Observation groups (names in env.obs_slices) left out of the reward's err^2; the model still predicts them."""
+    normalize_reward_dims: bool = False
+    """Weigh each dimension's squared error by (mean over dimensions) / (its own running mean) before err^2."""
+    reward_norm_rate: float = 1e-3
+    """Rate of each dimension's running mean squared error, per model step (an exact mean for the first 1/rate)."""
+    reward_norm_floor: float = 0.1
+    """A dimension's running mean counts as at least this fraction of the mean over dimensions (weight <= 1/floor)."""
 
     # -- MPO and Retrace (acme defaults unless the paper says otherwise) --
     policy_lr: float = 3e-4
@@ -295,6 +301,23 @@ def curiosity_reward(sq_err, eta_r: float, mean_over_dims: bool = True, dim_weig
     w = jnp.ones(sq_err.shape[-1]) if dim_weights is None else dim_weights
     err = jnp.sum(sq_err * w, axis=-1)
     return jnp.tanh(eta_r * (err / jnp.maximum(jnp.sum(w), 1.0) if mean_over_dims else err))
+
+
+def update_err_mean(err_mean, sq_err, count, rate: float):
+    """Running mean of each dimension's squared error: the exact mean of the first 1/rate batches,
+    then an exponential one. sq_err [..., D]; count = batches seen before this one."""
+    step = jnp.maximum(rate, 1.0 / (count + 1.0))
+    return err_mean + step * (jnp.mean(sq_err.reshape(-1, sq_err.shape[-1]), axis=0) - err_mean)
+
+
+def reward_dim_scale(err_mean, dim_weights, floor: float):
+    """[D] weight of each dimension's squared error under --normalize-reward-dims: m_bar / max(m_d,
+    floor * m_bar), with m_bar the mean running error over the reward's dimensions. A dimension
+    that is always mispredicted (touch) counts as much as a typical one, whatever its noise; a
+    dimension the model usually gets right weighs up to 1/floor times more when it is suddenly
+    wrong (a lifted cube's height). The reward's scale on typical data stays that of the paper's."""
+    m_bar = jnp.sum(err_mean * dim_weights) / jnp.maximum(jnp.sum(dim_weights), 1.0)
+    return m_bar / jnp.maximum(jnp.maximum(err_mean, floor * m_bar), 1e-12)
 
 
 def reward_dim_weights(args: Args, env) -> np.ndarray:
@@ -585,6 +608,7 @@ class TrainState(NamedTuple):
     policy_replay: Replay
     model_steps: jax.Array
     policy_steps: jax.Array
+    err_mean: jax.Array  # [obs] running mean squared error per dimension (update_err_mean)
     key: jax.Array
 
 
@@ -689,7 +713,7 @@ def make_learner(args: Args, env) -> Learner:
             duals, dual_tx.init(duals),
             replay_init(args.model_replay_size, traj),
             replay_init(args.policy_replay_size, {**traj, "reward": f32()}),
-            z, z, key)
+            z, z, jnp.zeros((obs_size,), jnp.float32), key)
 
     # -- acting: N actors, T steps of the current policy with sampled actions --------------------
     def collect(ts: TrainState):
@@ -733,10 +757,13 @@ def make_learner(args: Args, env) -> Learner:
         """One Adam step of f_dyn on `batch`; returns the batch's curiosity labels from the model
         BEFORE the step (paper)."""
         (loss, sq), grads = jax.value_and_grad(model_loss, has_aux=True)(ts.model_params, batch)
+        err_mean = dev.mean(update_err_mean(ts.err_mean, sq, ts.model_steps, args.reward_norm_rate))
+        if args.normalize_reward_dims:
+            sq = sq * reward_dim_scale(err_mean, reward_weights, args.reward_norm_floor)
         reward = curiosity_reward(sq, args.eta_r, args.reward_mean_over_dims, reward_weights)
         updates, model_opt = model_tx.update(dev.mean(grads), ts.model_opt, ts.model_params)
         ts = ts._replace(model_params=optax.apply_updates(ts.model_params, updates), model_opt=model_opt,
-                         model_steps=ts.model_steps + 1)
+                         model_steps=ts.model_steps + 1, err_mean=err_mean)
         # Which observation groups the reward comes from: each group's share of the squared error,
         # and the reward without it (a group the model cannot predict dominates the reward).
         group_err, r_without = dev.mean(

@@ -13,7 +13,8 @@
 #   A         the literal world model (s' = f(s, a), the paper's Eq. 1), touch left out of the reward [35K]
 #   B         A with 4 policy steps per model step [20K]
 #   literal   the literal world model, touch kept [35K]
-#   before    the earlier defaults: wide observation bounds, acme's stddev dual (1e-6, softplus(1000))
+#   norm      literal with --normalize-reward-dims, touch kept: no dimension named [35K]
+#   grip      A on the firm-grip hand (--env-config firm_grip=true) [35K]
 #   bounds    only the reach bounds (acme's stddev dual)
 #   stddev    only the stddev dual that can move (wide bounds)
 #   all       the current defaults: reach bounds and the stddev dual
@@ -42,13 +43,14 @@ flags_for() {
     A) echo "$A_FLAGS" ;;
     B) echo "$A_FLAGS --policy-steps-ratio 4" ;;
     literal) echo "--no-predict-delta" ;;
-    before) echo "--env-config wide_observation_bounds=true --epsilon-stddev 1e-6 --init-log-alpha-stddev 1000" ;;
+    norm) echo "--no-predict-delta --normalize-reward-dims" ;;
+    grip) echo "$A_FLAGS --env-config firm_grip=true" ;;
     bounds) echo "--epsilon-stddev 1e-6 --init-log-alpha-stddev 1000" ;;
     stddev) echo "--env-config wide_observation_bounds=true" ;;
     all) echo "" ;;
     no_touch) echo "--reward-exclude fingertip_sensors" ;;
     ratio2) echo "--policy-steps-ratio 2" ;;
-    *) echo "jaco_ablations.sh: unknown config '$1' (A B literal before bounds stddev all no_touch ratio2)" >&2; return 2 ;;
+    *) echo "jaco_ablations.sh: unknown config '$1' (A B literal norm grip bounds stddev all no_touch ratio2)" >&2; return 2 ;;
   esac
 }
 

@@ -33,8 +33,8 @@ from envs.jaco import CUBES, OBS_SLICES  # noqa: E402
 class Scene:
     """C MuJoCo twin of envs/jaco.py: reset, step and observation."""
 
-    def __init__(self):
-        self.env = envs.make("jaco")
+    def __init__(self, **env_config):
+        self.env = envs.make("jaco", **env_config)
         self.m = self.env.mj_model
         self.site = self.m.site("pinchsite").id
         self.home = self.m.keyframe("home").qpos.copy()

@@ -113,6 +113,31 @@ OBS_SIZE = 72
 assert max(s.stop for s in OBS_SLICES.values()) == OBS_SIZE
 
 
+FIRM_GRIP_FINGER_GAIN = 10.0
+FIRM_GRIP_FRICTION = 2.0
+FIRM_GRIP_SOLIMP = (0.97, 0.995, 0.001)
+
+
+def hand_cube_pairs(m: mujoco.MjModel) -> list[int]:
+    """Indices of the explicit contact pairs between the hand (palm, finger links) and a cube."""
+    cubes = {m.geom(f"{c}_cube").id for c in CUBES}
+    hand = {i for i in range(m.ngeom) if m.geom(i).name.startswith(("palm", "finger"))}
+    return [i for i in range(m.npair) if {m.pair_geom1[i], m.pair_geom2[i]} & cubes
+            and {m.pair_geom1[i], m.pair_geom2[i]} & hand]
+
+
+def firm_grip(m: mujoco.MjModel) -> None:
+    """`Config.firm_grip`, in place: finger torque clip(10 a, -1, 1) Nm (at a stall the servo's
+    torque is its motor's), and hand x cube contacts with more friction and a harder solimp."""
+    fingers = np.arange(6, 9)
+    m.actuator_gainprm[fingers, 0] *= FIRM_GRIP_FINGER_GAIN
+    m.actuator_forcelimited[fingers] = 1
+    m.actuator_forcerange[fingers] = [-1.0, 1.0]
+    for i in hand_cube_pairs(m):
+        m.pair_friction[i, :2] = FIRM_GRIP_FRICTION
+        m.pair_solimp[i, :3] = FIRM_GRIP_SOLIMP
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     ctrl_dt: float = 0.05
@@ -150,6 +175,11 @@ class Config:
     """|cube linear velocity| bound (m/s) for observation normalisation."""
     cube_angvel_bound: float = 10.0
     """|cube angular velocity| bound (rad/s) for observation normalisation."""
+    firm_grip: bool = False
+    """A hand that holds what it grips, closer to dm_control's hand servo (full force for any
+    positive command): the finger motors give clip(10 a, -1, 1) Nm instead of a Nm, and the
+    palm/finger x cube contacts get friction 2 and solimp (0.97, 0.995, 0.001) instead of 1 and
+    MuJoCo's (0.9, 0.95, 0.001). `benchmarks/jaco_grip_probe.py` measures both hands."""
     wide_observation_bounds: bool = False
     """Normalise with the earlier, wider boxes (cube x/y +-1 m, z -0.1..1.2 m, rel_pos +-2 m, touch
     20 N, cube speed 2 m/s, spin 20 rad/s, 2x the servo speed limits) instead of the reach boxes."""
@@ -166,6 +196,8 @@ class Jaco(MjxEnv):
         mj_model = mujoco.MjModel.from_xml_path(XML_PATH)
         mj_model.opt.iterations = config.solver_iterations
         mj_model.opt.ls_iterations = config.ls_iterations
+        if config.firm_grip:
+            firm_grip(mj_model)
         super().__init__(mj_model, config.ctrl_dt, config.sim_dt, config.episode_length)
 
         m = mj_model

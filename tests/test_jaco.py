@@ -340,6 +340,69 @@ def test_a_scripted_grasp_lifts_the_red_cube(env, train, first_state):
     assert np.all(cubes[:, red][:, 2] > half + 0.15) and np.all(np.abs(cubes[:, 18] - half) < 2e-3)
 
 
+@pytest.fixture(scope="module")
+def firm(env):
+    """The firm-grip hand (`Config.firm_grip`), a whole episode long: its own compiled step."""
+    firm_env = envs.make("jaco", firm_grip=True)
+    train_env = envs.wrap_for_training(firm_env)
+    return firm_env, jax.jit(train_env.reset), jax.jit(train_env.step)
+
+
+def test_the_firm_grip_holds_a_lifted_cube_for_a_whole_episode(firm):
+    """With `firm_grip` a scripted grasp lifts the red cube and holds it to the episode's end, at
+    finger commands 0.3 and 1 and under Gaussian arm noise (stddev 0.3) once the hand has closed:
+    envs 0-3 are (f, sigma) = (0.3, 0), (1, 0), (0.3, 0.3), (1, 0.3). The default hand drops it
+    (`benchmarks/jaco_grip_probe.py`). Physics changes outside the hand x cube contacts: none."""
+    firm_env, reset, step = firm
+    m, base = firm_env.mj_model, envs.make("jaco").mj_model
+    changed = set(envs.jaco.hand_cube_pairs(m))
+    assert len(changed) == 14
+    same = [i for i in range(m.npair) if i not in changed]
+    np.testing.assert_array_equal(m.pair_friction[same], base.pair_friction[same])
+    np.testing.assert_array_equal(m.pair_solimp[same], base.pair_solimp[same])
+    np.testing.assert_array_equal(m.actuator_gainprm[:6], base.actuator_gainprm[:6])
+
+    site, red, half = m.site("pinchsite").id, slice(9, 12), firm_env._cube_half
+    episode = firm_env.episode_length
+    above = _c_data(firm_env, _home(firm_env)).site_xpos[site].copy()
+    qpos = _home(firm_env)
+    qpos[9:16] = [above[0], above[1], half, 1, 0, 0, 0]  # red right under the pinch site
+    qpos[16:23] = [above[0] + 0.12, above[1] + 0.12, half, 1, 0, 0, 0]
+    state = _with_qpos(reset(jax.random.split(jax.random.PRNGKey(0), N_ENVS)), qpos)
+    hand_down = _c_data(firm_env, qpos).site_xmat[site].reshape(3, 3).copy()
+    fingers, sigma = np.array([0.3, 1.0, 0.3, 1.0]), np.array([0.0, 0.0, 0.3, 0.3])
+    rng = np.random.default_rng(0)
+    jac_pos, jac_rot = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+
+    def arm(i, target):  # env i's pinch site to `target` at <= 0.1 m/s, hand kept pointing down
+        d = _c_data(firm_env, np.asarray(state.pipeline_state.qpos[i]), np.asarray(state.pipeline_state.qvel[i]))
+        mujoco.mj_jacSite(m, d, jac_pos, jac_rot, site)
+        rot = d.site_xmat[site].reshape(3, 3)
+        target = d.site_xpos[site] if target is None else target
+        twist = np.concatenate([np.clip(2.0 * (target - d.site_xpos[site]), -0.1, 0.1),
+                                sum(np.cross(rot[:, k], hand_down[:, k]) for k in range(3))])
+        dq = np.linalg.lstsq(np.vstack([jac_pos[:, :6], jac_rot[:, :6]]), twist, rcond=None)[0]
+        return np.clip(dq / firm_env._vmax[:6], -1, 1)
+
+    lifted = []
+    up = np.array([above[0], above[1], half + 0.2])
+    for t in range(episode):  # descend with the hand open, close where the hand is, raise and hold
+        target, f = (qpos[9:12], -np.ones(N_ENVS)) if t < 60 else ((None, fingers) if t < 80 else (up, fingers))
+        a = np.stack([arm(i, target) for i in range(N_ENVS)])
+        if t >= 80:
+            a += sigma[:, None] * rng.normal(size=a.shape)
+        state = step(state, jnp.asarray(np.concatenate([a, f[:, None].repeat(3, 1)], 1), jnp.float32))
+        assert not np.asarray(state.done).any() or t == episode - 1
+        lifted.append(np.asarray(state.metrics["lift_red"]))
+    lifted = np.array(lifted)
+    assert not lifted[:80].any()  # not before the hand closes and rises
+    first = lifted.argmax(axis=0)
+    assert np.all(first < 100), first
+    # Held from its first lifted step to the episode's end, in every env: it never drops.
+    for i in range(N_ENVS):
+        assert lifted[first[i]:, i].all(), (i, np.nonzero(~lifted[first[i]:, i].astype(bool))[0][:5] + first[i])
+
+
 def test_no_early_termination_and_fresh_auto_reset(env, train, first_state):
     _, reset, step = train
     first_obs = np.asarray(first_state.obs)

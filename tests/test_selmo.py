@@ -229,6 +229,50 @@ def test_curiosity_group_shares_sum_to_one_and_follow_a_planted_error():
     np.testing.assert_allclose(r_w[1], np.mean(S.curiosity_reward(jnp.asarray(planted), 10.0, True, w)), rtol=1e-6)
 
 
+def test_running_error_mean_is_exact_then_exponential():
+    rng = np.random.default_rng(0)
+    batches = rng.uniform(0, 1, (5, 4, 3, 2)).astype(np.float32)  # 5 batches of [B, T, D]
+    m = jnp.zeros(2)
+    for i, b in enumerate(batches[:3]):
+        m = S.update_err_mean(m, jnp.asarray(b), i, 0.25)  # 1/rate = 4: an exact mean so far
+    np.testing.assert_allclose(m, batches[:3].reshape(-1, 2).mean(0), rtol=1e-6)
+    m4 = S.update_err_mean(m, jnp.asarray(batches[3]), 3, 0.25)
+    m5 = S.update_err_mean(m4, jnp.asarray(batches[4]), 4, 0.25)  # now exponential at rate 0.25
+    np.testing.assert_allclose(m5, m4 + 0.25 * (batches[4].reshape(-1, 2).mean(0) - m4), rtol=1e-6)
+
+
+def test_normalized_reward_caps_a_noisy_dimension_and_lifts_a_quiet_one():
+    """--normalize-reward-dims: a dimension the model never predicts (touch) cannot hold the
+    reward, a usually well-predicted one (a resting cube's height) pays when it is suddenly wrong,
+    and the reward's level on typical data stays that of the paper's labels."""
+    rng = np.random.default_rng(0)
+    D = 8
+    typical = rng.uniform(0, 0.02, (256, D)).astype(np.float32)
+    typical[:, 0] *= 0.01  # dimension 0: usually predicted ~100x better
+    typical[:, 7] += rng.uniform(0.5, 1.5, 256)  # dimension 7: noise that never goes away
+    w = jnp.ones(D)
+    err_mean = jnp.asarray(typical.mean(0))
+    scale = np.asarray(S.reward_dim_scale(err_mean, w, 0.1))
+    plain_share = typical[:, 7].sum() / typical.sum()
+    norm_share = (typical * scale)[:, 7].sum() / (typical * scale).sum()
+    assert plain_share > 0.9 and norm_share < 2.0 / D, (plain_share, norm_share)
+    # The same surprise (0.05) in dimension 0 pays more than in dimension 1, and 1/floor at most.
+    surprise = np.zeros((2, D), np.float32)
+    surprise[0, 0] = surprise[1, 1] = 0.05
+    r = np.asarray(S.curiosity_reward(jnp.asarray(surprise * scale), 10.0, True, w))
+    r_plain = np.asarray(S.curiosity_reward(jnp.asarray(surprise), 10.0, True, w))
+    assert r[0] > 2 * r[1] and r_plain[0] == r_plain[1]
+    np.testing.assert_allclose(scale[0], 10.0, rtol=1e-6)  # floored: 0.1 of the mean over dimensions
+    # Typical data: sum_d m_d * scale_d <= D * m_bar (the floor only lowers it).
+    m_bar = float(np.mean(typical.mean(0)))
+    assert np.sum(typical.mean(0) * scale) <= D * m_bar * (1 + 1e-5)
+    assert np.sum(typical.mean(0) * scale) > 0.5 * D * m_bar
+    # Excluded dimensions are left out of m_bar.
+    w7 = jnp.asarray([1.0] * 7 + [0.0])
+    s7 = np.asarray(S.reward_dim_scale(err_mean, w7, 0.1))
+    np.testing.assert_allclose(s7[1], typical[:, :7].mean() / typical[:, 1].mean(), rtol=1e-5)
+
+
 def _stddev_after_updates(args, steps, obs_dim=8, act_dim=4):
     """Mean policy stddev after `steps` MPO updates (policy, duals, targets) against a fixed critic
     Q(s, a) = -100 |a - 0.3|^2 that prefers one precise action."""
@@ -371,6 +415,16 @@ def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
                               S.normalize_obs(new["next_obs"], low, high), True)
     np.testing.assert_allclose(new["reward"], np.tanh(10.0 * np.asarray(sq).mean(-1)), rtol=1e-5, atol=1e-6)
     assert not np.allclose(jax.tree.leaves(ts2.model_params)[0], jax.tree.leaves(before)[0])
+    # The running error mean: two model steps so far, so this batch enters the exact mean with 1/3.
+    sq_batch = np.asarray(sq).reshape(-1, env.observation_size).mean(0)
+    np.testing.assert_allclose(ts2.err_mean, ts.err_mean + (sq_batch - ts.err_mean) / 3, rtol=1e-5, atol=1e-8)
+    # --normalize-reward-dims labels the same batch with each dimension weighed by reward_dim_scale.
+    norm_learner = S.make_learner(dataclasses.replace(args, normalize_reward_dims=True), env)
+    ts3, _ = jax.jit(norm_learner.model_step)(ts, jax.random.PRNGKey(5))
+    labels = ts3.policy_replay.data["reward"][ptr:ptr + args.batch_size]
+    scale = S.reward_dim_scale(ts2.err_mean, jnp.ones(env.observation_size), args.reward_norm_floor)
+    np.testing.assert_allclose(labels, np.tanh(10.0 * np.asarray(sq * scale).mean(-1)), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(labels, new["reward"])
 
     # The target networks are a hard copy of the online ones at every target_update_period-th
     # policy step, and stay frozen in between. One iteration takes 2 policy steps; it reuses the
