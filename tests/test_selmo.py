@@ -247,7 +247,7 @@ def test_normalized_reward_caps_a_noisy_dimension_and_lifts_a_quiet_one():
     and the reward's level on typical data stays that of the paper's labels."""
     rng = np.random.default_rng(0)
     D = 8
-    typical = rng.uniform(0, 0.02, (256, D)).astype(np.float32)
+    typical = rng.uniform(0, 0.2, (256, D)).astype(np.float32)
     typical[:, 0] *= 0.01  # dimension 0: usually predicted ~100x better
     typical[:, 7] += rng.uniform(0.5, 1.5, 256)  # dimension 7: noise that never goes away
     w = jnp.ones(D)
@@ -255,7 +255,7 @@ def test_normalized_reward_caps_a_noisy_dimension_and_lifts_a_quiet_one():
     scale = np.asarray(S.reward_dim_scale(err_mean, w, 0.1))
     plain_share = typical[:, 7].sum() / typical.sum()
     norm_share = (typical * scale)[:, 7].sum() / (typical * scale).sum()
-    assert plain_share > 0.9 and norm_share < 2.0 / D, (plain_share, norm_share)
+    assert plain_share > 0.5 and norm_share < 1.5 / D, (plain_share, norm_share)
     # The same surprise (0.05) in dimension 0 pays more than in dimension 1, and 1/floor at most.
     surprise = np.zeros((2, D), np.float32)
     surprise[0, 0] = surprise[1, 1] = 0.05
