@@ -396,6 +396,7 @@ def test_the_firm_grip_holds_a_lifted_cube_for_a_whole_episode(firm):
         lifted.append(np.asarray(state.metrics["lift_red"]))
     lifted = np.array(lifted)
     assert not lifted[:80].any()  # not before the hand closes and rises
+    assert lifted.any(axis=0).all(), lifted.sum(axis=0)  # lifted in every env
     first = lifted.argmax(axis=0)
     assert np.all(first < 100), first
     # Held from its first lifted step to the episode's end, in every env: it never drops.
