@@ -2,11 +2,11 @@
 
     python benchmarks/ablation_summary.py RUN_DIR [RUN_DIR ...] [--json OUT.json]
 
-Per run: iterations, episodes, median seconds per iteration; lift_red of the snapshots evaluated
-during training (`timeline/`, policy mean, 20 rollouts; its maximum and the episodes of the
-points at >= 5) and of the training rollouts; the policy stddev; the curiosity reward; and the
-observation groups with the largest share of the world model's squared error (mean over the last
-20 iterations).
+Per run: iterations, episodes, median seconds per iteration, learner updates; lift_red of the
+snapshots evaluated during training (`timeline/`, policy mean, 20 rollouts; its maximum, raw and
+smoothed over the evaluated points, and the episodes of the points at >= 5) and of the training
+rollouts; the policy stddev; the curiosity reward; and the observation groups with the largest
+share of the reward's squared error (mean over the last 20 iterations).
 """
 
 import argparse
@@ -17,7 +17,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from common import read_scalars  # noqa: E402
+from common import exponential_smooth, read_scalars  # noqa: E402
 
 LIFT = 5.0  # the issue's bar: smoothed lift_red of the snapshots >= 5 (steps with the cube held up)
 
@@ -36,13 +36,16 @@ def summarise(run_dir: str) -> dict:
     if "charts/episodes" not in s:
         return {**out, "iterations": 0}
     out.update(iterations=s["charts/episodes"]["steps"][-1], episodes=int(s["charts/episodes"]["values"][-1]),
-               iteration_s=float(np.median(s["perf/iteration_s"]["values"])) if "perf/iteration_s" in s else None)
+               iteration_s=float(np.median(s["perf/iteration_s"]["values"])) if "perf/iteration_s" in s else None,
+               model_updates=int(np.sum(s.get("perf/model_updates", {}).get("values", []))),
+               policy_updates=int(np.sum(s.get("perf/policy_updates", {}).get("values", []))))
     for task in ("lift_red", "lift_blue", "reach_red", "move_red"):
         tl = s.get(f"timeline/{task}_return")
         if tl:
             v = np.asarray(tl["values"])
             out[f"timeline_{task}_max"] = float(v.max())
             out[f"timeline_{task}_max_at"] = int(tl["steps"][int(v.argmax())])
+            out[f"timeline_{task}_smoothed_max"] = float(exponential_smooth(v).max())  # over the evaluated points
             if task.startswith("lift"):
                 out[f"timeline_{task}_ge{LIFT:g}_at"] = [int(e) for e, x in zip(tl["steps"], v) if x >= LIFT]
         tr = s.get(f"task/{task}_return")
@@ -64,7 +67,9 @@ def main() -> None:
     for r in rows:
         shares = " ".join(f"{k}={v:.2f}" for k, v in r.get("top_shares", {}).items())
         print(f"{r['run']}: it={r.get('iterations')} ep={r.get('episodes')} s/it={r.get('iteration_s') or 0:.2f} "
+              f"updates={r.get('model_updates')}+{r.get('policy_updates')} "
               f"lift_red(timeline max {r.get('timeline_lift_red_max', float('nan')):.1f} at {r.get('timeline_lift_red_max_at')}, "
+              f"smoothed {r.get('timeline_lift_red_smoothed_max', float('nan')):.1f}, "
               f">={LIFT:g} at {r.get(f'timeline_lift_red_ge{LIFT:g}_at')}) train_lift_max={r.get('train_lift_red_max', float('nan')):.2f} "
               f"reach_red_max={r.get('timeline_reach_red_max', float('nan')):.1f} std={r.get('pi_stddev', float('nan')):.3f} "
               f"r={r.get('reward_mean', float('nan')):.3f} shares: {shares}")
