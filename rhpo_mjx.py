@@ -145,7 +145,7 @@ class Args:
     high_level_hidden: tuple[int, ...] = (256, 256)
     """Categorical high level's own MLP (elu) on the normalised observation."""
     critic_hidden: tuple[int, ...] = (512, 512, 256)
-    """Critic [tanh(input), 512, elu, 512, elu, 256, 1] (no nonlinearity before the output, as in the paper)."""
+    """Critic [tanh(input), 512, elu, 512, elu, 256, elu, 1], SelMo's (README, "last hidden layer")."""
     policy_init_scale: float = 0.7
     """Initial stddev of the trainable component (acme: 0.7)."""
     policy_min_scale: float = 1e-6
@@ -170,16 +170,16 @@ class Args:
     """KL bound of the non-parametric E-step policy (acme: 0.1)."""
     epsilon_mean: float = 0.0025
     """KL bound on the trainable component's mean, per action dimension (acme: 0.0025)."""
-    epsilon_stddev: float = 1e-6
-    """KL bound on the trainable component's stddev, per action dimension (acme: 1e-6)."""
+    epsilon_stddev: float = 1e-5
+    """KL bound on the trainable component's stddev, per action dimension (acme: 1e-6; README, "MPO stddev dual")."""
     epsilon_categorical: float = 1e-4
     """KL bound on the categorical high level, KL(w_target(s) || w(s)); small on purpose (`rhpo_policy_loss`)."""
     init_log_temperature: float = 10.0
     """Initial temperature dual, softplus space (acme: 10)."""
     init_log_alpha_mean: float = 10.0
     """Initial mean-KL dual, softplus space (acme: 10)."""
-    init_log_alpha_stddev: float = 1000.0
-    """Initial stddev-KL dual, softplus space (acme: 1000)."""
+    init_log_alpha_stddev: float = 10.0
+    """Initial stddev-KL dual, softplus space (acme: 1000, which Adam at dual_lr needs ~1e5 steps to move)."""
     init_log_alpha_categorical: float = 10.0
     """Initial categorical-KL dual, softplus space (as the mean dual)."""
     action_penalization: bool = True
@@ -266,7 +266,7 @@ class HighLevel(nn.Module):
 
 
 class Critic(nn.Module):
-    """Q: [tanh(input), 512, elu, 512, elu, 256, 1] on (normalised obs, clipped action)."""
+    """Q: [tanh(input), 512, elu, 512, elu, 256, elu, 1] on (normalised obs, clipped action), as selmo_mjx's."""
 
     hidden: Sequence[int] = (512, 512, 256)
 
@@ -274,9 +274,7 @@ class Critic(nn.Module):
     def __call__(self, obs_n, action):
         x = jnp.tanh(jnp.concatenate([obs_n, jnp.clip(action, -1.0, 1.0)], axis=-1))
         for i, h in enumerate(self.hidden):
-            x = nn.Dense(h, name=f"hidden_{i}")(x)
-            if i < len(self.hidden) - 1:  # the paper lists no nonlinearity before the output layer
-                x = nn.elu(x)
+            x = nn.elu(nn.Dense(h, name=f"hidden_{i}")(x))
         return nn.Dense(1, kernel_init=nn.initializers.truncated_normal(0.01), name="q")(x)[..., 0]
 
 
@@ -598,7 +596,8 @@ def learner_steps(args: Args) -> int:
     return max(1, round(args.num_envs * args.samples_per_insert / args.batch_size))
 
 
-def _optimizers(args: Args):
+def make_optimizers(args: Args):
+    """(policy, critic, dual) optimisers: Adam after global-norm clipping, as in selmo_mjx."""
     clip = optax.clip_by_global_norm(args.grad_norm_clip)
     return (optax.chain(clip, optax.adam(args.policy_lr)), optax.chain(clip, optax.adam(args.critic_lr)),
             optax.chain(clip, optax.adam(args.dual_lr)))
@@ -616,7 +615,7 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
     """(TrainState, key) -> (TrainState, (ok, stats)): one RHPO + Retrace update on a replay batch,
     skipped (state unchanged) while the replay holds too few eligible trajectories."""
     B, T, N = args.batch_size, args.traj_len, args.num_action_samples
-    policy_tx, critic_tx, dual_tx = _optimizers(args)
+    policy_tx, critic_tx, dual_tx = make_optimizers(args)
 
     one_truncation = spec.episode_length >= T  # two time limits are >= episode_length steps apart
 
@@ -727,7 +726,7 @@ def _build(args: Args, spec: Spec):
         raise ValueError(f"unknown task {args.task!r} for env {args.env!r}; its tasks: {env.task_names}")
     train_env = envs.wrap_for_training(env)
     nets = make_nets(args, spec)
-    policy_tx, critic_tx, dual_tx = _optimizers(args)
+    policy_tx, critic_tx, dual_tx = make_optimizers(args)
     learner_step = make_learner_step(args, spec, nets)
     S, N, T, K = args.num_seeds, args.num_envs, args.traj_len, learner_steps(args)
 

@@ -22,10 +22,10 @@ Gaussian math are a copy of selmo_mjx.py's, vmapped over intentions (a standalon
 kept equal by tests/test_mpo_copies.py).
 
 Networks (the SelMo sizes, DESIGN.md; heads per intention on a shared torso, as in SAC-X):
-  policy: obs in [-1, 1] -> FC256 elu FC256 elu (shared) -> per intention FC128 -> Gaussian head
+  policy: obs in [-1, 1] -> FC256 elu FC256 elu (shared) -> per intention FC128 elu -> Gaussian head
           (mean, stddev = init_scale * softplus(x) / softplus(0) + min_scale, acme's head form)
-  critic: tanh([obs, action]) -> FC512 elu FC512 elu (shared) -> per intention FC256 -> FC1
-  The paper lists no nonlinearity between the last two layers of either network; kept literally.
+  critic: tanh([obs, action]) -> FC512 elu FC512 elu (shared) -> per intention FC256 elu -> FC1
+  With one intention these are selmo_mjx's networks (README, "last hidden layer").
 
 Scheduler. An actor's episode is cut into slots of `schedule_period` steps; at each slot start the
 actor draws an intention. SAC-U: uniform. SAC-Q (simplified from Riedmiller et al., whose table is
@@ -141,16 +141,16 @@ class Args:
     """KL bound of the non-parametric E-step policy (temperature dual)."""
     epsilon_mean: float = 0.0025
     """KL bound on the policy mean, per action dimension."""
-    epsilon_stddev: float = 1e-6
-    """KL bound on the policy stddev, per action dimension."""
+    epsilon_stddev: float = 1e-5
+    """KL bound on the policy stddev, per action dimension (acme: 1e-6; README, "MPO stddev dual")."""
     per_dim_constraining: bool = True
     """Constrain the KL per action dimension (acme default); else on the sum over dimensions."""
     init_log_temperature: float = 10.0
     """Initial temperature dual (softplus-parametrised)."""
     init_log_alpha_mean: float = 10.0
     """Initial mean-KL dual (softplus-parametrised)."""
-    init_log_alpha_stddev: float = 1000.0
-    """Initial stddev-KL dual (softplus-parametrised)."""
+    init_log_alpha_stddev: float = 10.0
+    """Initial stddev-KL dual (softplus-parametrised; acme: 1000, which Adam at dual_lr needs ~1e5 steps to move)."""
     action_penalization: bool = True
     """MO-MPO penalty on sampled actions outside [-1, 1] (acme's default)."""
     epsilon_penalty: float = 0.001
@@ -206,7 +206,8 @@ class MultiDense(nn.Module):
 
 
 class Policy(nn.Module):
-    """obs (..., D) -> mean, stddev (..., heads, A)."""
+    """obs (..., D) -> mean, stddev (..., heads, A): [torso, elu each] shared, then per intention
+    [head, elu] and the Gaussian head; with one intention, selmo_mjx's Policy."""
 
     action_dim: int
     heads: int
@@ -221,7 +222,7 @@ class Policy(nn.Module):
         for width in self.torso:
             x = nn.elu(nn.Dense(width)(x))
         x = jnp.broadcast_to(x[..., None, :], x.shape[:-1] + (self.heads, x.shape[-1]))
-        x = MultiDense(self.heads, self.head)(x)
+        x = nn.elu(MultiDense(self.heads, self.head)(x))
         mean = MultiDense(self.heads, self.action_dim, scale=1e-4)(x)
         raw = MultiDense(self.heads, self.action_dim)(x)
         std = self.init_scale * jax.nn.softplus(raw) / jax.nn.softplus(0.0) + self.min_scale
@@ -229,7 +230,8 @@ class Policy(nn.Module):
 
 
 class Critic(nn.Module):
-    """obs (..., D), actions (..., heads, A) -> Q (..., heads): head i scores action i."""
+    """obs (..., D), actions (..., heads, A) -> Q (..., heads): head i scores action i. tanh(input),
+    [torso, elu each], then per intention [head, elu, 1]; with one intention, selmo_mjx's Critic."""
 
     heads: int
     torso: tuple[int, ...]
@@ -241,7 +243,7 @@ class Critic(nn.Module):
         x = jnp.tanh(jnp.concatenate([obs, actions], axis=-1))
         for width in self.torso:
             x = nn.elu(nn.Dense(width)(x))
-        x = MultiDense(self.heads, self.head)(x)
+        x = nn.elu(MultiDense(self.heads, self.head)(x))
         return MultiDense(self.heads, 1)(x)[..., 0]
 
 
@@ -499,10 +501,10 @@ def schedule_observe(sched, slot, main_reward, done, args: Args):
 # Learner and the jitted iteration
 # ===============================================================================================
 def make_optimizers(args: Args):
-    policy_opt = optax.chain(optax.clip_by_global_norm(args.grad_clip), optax.adam(args.policy_lr))
-    critic_opt = optax.chain(optax.clip_by_global_norm(args.grad_clip), optax.adam(args.critic_lr))
-    dual_opt = optax.adam(args.dual_lr)
-    return policy_opt, critic_opt, dual_opt
+    """(policy, critic, dual) optimisers: Adam after global-norm clipping, as in selmo_mjx."""
+    clip = optax.clip_by_global_norm(args.grad_clip)
+    return (optax.chain(clip, optax.adam(args.policy_lr)), optax.chain(clip, optax.adam(args.critic_lr)),
+            optax.chain(clip, optax.adam(args.dual_lr)))
 
 
 def init_learner(key, args: Args, spec: Spec):

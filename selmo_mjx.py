@@ -664,6 +664,14 @@ def _masked_mean(stats: dict, ok):
     return {k: jnp.sum(jnp.where(ok, v, 0.0)) / n for k, v in stats.items()}
 
 
+def make_optimizers(args: Args):
+    """(world model, policy, critic, dual) optimisers: the paper's plain Adam for f_dyn; Adam after
+    global-norm clipping for the MPO learner (the same chains in rhpo_mjx and sacx_mjx)."""
+    clip = optax.clip_by_global_norm(args.grad_norm_clip)
+    return (optax.adam(args.model_lr), optax.chain(clip, optax.adam(args.policy_lr)),
+            optax.chain(clip, optax.adam(args.critic_lr)), optax.chain(clip, optax.adam(args.dual_lr)))
+
+
 def make_learner(args: Args, env) -> Learner:
     """Build init and the one-iteration function for `env` (already episode-limited)."""
     train_env = envs.wrap_for_training(env)
@@ -681,11 +689,7 @@ def make_learner(args: Args, env) -> Learner:
     policy = Policy(act_size, init_scale=args.policy_init_scale, min_scale=args.policy_min_scale)
     critic = Critic()
     world_model = WorldModel(obs_size)
-    clip = optax.clip_by_global_norm(args.grad_norm_clip)
-    model_tx = optax.adam(args.model_lr)  # the paper's plain Adam for f_dyn
-    policy_tx = optax.chain(clip, optax.adam(args.policy_lr))
-    critic_tx = optax.chain(clip, optax.adam(args.critic_lr))
-    dual_tx = optax.chain(clip, optax.adam(args.dual_lr))
+    model_tx, policy_tx, critic_tx, dual_tx = make_optimizers(args)
     norm = lambda o: normalize_obs(o, low, high)  # noqa: E731
     reward_weights = jnp.asarray(reward_dim_weights(args, env))
     groups = jnp.asarray(group_matrix(env.obs_slices, obs_size))

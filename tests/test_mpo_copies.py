@@ -145,3 +145,59 @@ def test_the_args_the_copies_read_default_alike():
     for mod in (rhpo_mjx, sacx_mjx):
         other = dataclasses.asdict(mod.Args())
         assert {k: other[k] for k in shared} == {k: sel[k] for k in shared}, mod.__name__
+
+
+def _dense(p):
+    return {"kernel": p["kernel"], "bias": p["bias"]}
+
+
+def test_networks_are_selmos():
+    """rhpo's critic is selmo's; sacx's policy and critic with one intention are selmo's, layer
+    for layer (sacx's per-intention layers are MultiDense with a leading heads axis)."""
+    key = jax.random.PRNGKey(1)
+    obs, act = jax.random.uniform(key, (5, 4), minval=-1, maxval=1), jax.random.uniform(key, (5, D), minval=-2, maxval=2)
+    c = selmo_mjx.Critic((8, 8, 6))
+    c_params = jax.tree.map(lambda x: x + 0.05, c.init(key, obs[0], act[0]))
+    _same(rhpo_mjx.Critic((8, 8, 6)).apply(c_params, obs, act), c.apply(c_params, obs, act))
+
+    p = selmo_mjx.Policy(D, (8, 8, 6))
+    p_params = jax.tree.map(lambda x: x + 0.05, p.init(key, obs[0]))["params"]
+    sp = sacx_mjx.Policy(D, 1, (8, 8), 6, 0.7, 1e-6)
+    heads = lambda d: {"kernel": d["kernel"][None], "bias": d["bias"][None]}  # noqa: E731
+    sp_params = {"params": {"Dense_0": _dense(p_params["hidden_0"]), "Dense_1": _dense(p_params["hidden_1"]),
+                            "MultiDense_0": heads(p_params["hidden_2"]), "MultiDense_1": heads(p_params["mean"]),
+                            "MultiDense_2": heads(p_params["stddev"])}}
+    jax.tree.map(lambda a, b: np.testing.assert_equal(a.shape, b.shape), sp_params, sp.init(key, obs[0]))
+    mean, std = sp.apply(sp_params, obs)
+    s_mean, s_std = p.apply({"params": p_params}, obs)
+    _same((mean[:, 0], std[:, 0]), (s_mean, s_std))
+
+    cp = c_params["params"]
+    sc = sacx_mjx.Critic(1, (8, 8), 6)
+    sc_params = {"params": {"Dense_0": _dense(cp["hidden_0"]), "Dense_1": _dense(cp["hidden_1"]),
+                            "MultiDense_0": heads(cp["hidden_2"]), "MultiDense_1": heads(cp["q"])}}
+    jax.tree.map(lambda a, b: np.testing.assert_equal(a.shape, b.shape), sc_params, sc.init(key, obs[0], act[:1]))
+    clipped = jnp.clip(act, -1.0, 1.0)  # selmo's critic clips the action itself; sacx's takes it clipped
+    _same(sc.apply(sc_params, obs, clipped[:, None])[:, 0], c.apply(c_params, obs, act))
+
+
+def test_optimisers_and_stddev_dual_defaults_are_selmos():
+    """The policy, critic and dual optimisers of rhpo and sacx take selmo's steps on the same
+    gradients (clipping included: the gradients exceed the clip), and the stddev dual starts alike."""
+    sel = selmo_mjx.make_optimizers(selmo_mjx.Args())[1:]
+    params = {"w": jnp.ones((3, 2)), "b": jnp.zeros(2)}
+    grads = [jax.tree.map(lambda x, i=i: 30.0 * (i + 1) * jnp.cos(x + i), params) for i in range(3)]
+
+    def steps(tx):
+        p, state, out = params, tx.init(params), []
+        for g in grads:
+            up, state = tx.update(g, state, p)
+            p = jax.tree.map(lambda a, b: a + b, p, up)
+            out.append(p)
+        return out
+
+    for name, m in COPIES.items():
+        for tx, ref in zip(m.make_optimizers(m.Args()), sel, strict=True):
+            _same(steps(tx), steps(ref))
+        for field in ("epsilon_stddev", "init_log_alpha_stddev", "dual_lr", "epsilon", "epsilon_mean"):
+            assert getattr(m.Args(), field) == getattr(selmo_mjx.Args(), field), (name, field)
