@@ -87,7 +87,7 @@ def test_learner_updates_only_trainable_parts(k):
                    **TINY_NETS)
     spec = _spec(k)
     nets = rh.make_nets(args, spec)
-    policy_tx, critic_tx, dual_tx = rh._optimizers(args)
+    policy_tx, critic_tx, dual_tx = rh.make_optimizers(args)
     params, critic, duals = rh.init_learner_params(args, spec, nets, jax.random.PRNGKey(1))
     frozen = jax.tree.map(jnp.asarray, _random_snapshots(k)) if k else None
     kk = jax.random.split(jax.random.PRNGKey(2), 4)
