@@ -47,23 +47,50 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import errno
 import functools
 import hashlib
+import importlib
 import io
 import json
 import logging
 import math
 import os
+import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Literal, Mapping, NamedTuple, Sequence
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import tyro
+
+
+class _ImportedAtFirstUse:
+    """A module that is imported when one of its attributes is first read. JAX takes seconds to
+    import: the scripts' `--help` and their flag, run-directory and resume checks answer before it."""
+
+    def __init__(self, name: str):
+        self._name = name
+
+    def __getattr__(self, attr: str):
+        return getattr(importlib.import_module(self._name), attr)
+
+
+jax = _ImportedAtFirstUse("jax")
+jnp = _ImportedAtFirstUse("jax.numpy")
+
+
+def _jit(**jit_kw) -> Callable:
+    """`jax.jit(fn, **jit_kw)`, made at the first call rather than at import (`_ImportedAtFirstUse`)."""
+
+    def wrap(fn: Callable) -> Callable:
+        jitted = functools.cache(lambda: jax.jit(fn, **jit_kw))
+        return functools.wraps(fn)(lambda *args, **kw: jitted()(*args, **kw))
+
+    return wrap
 
 # File names the scripts write into a run directory (so that plot commands can take run dirs).
 TIMELINE_CSV = "timeline.csv"
@@ -191,6 +218,154 @@ def check_flags(args: Any, positive: Sequence[str] = (), non_negative: Sequence[
                 raise ValueError(f"--{name.replace('_', '-')} must {what}, got {getattr(args, name)}")
 
 
+def flag(field: str) -> str:
+    """The command-line flag of an Args field: `num_envs` -> `--num-envs`."""
+    return "--" + field.replace("_", "-")
+
+
+def flag_text(field: str, value: Any) -> str:
+    """How the flag of `field` set to `value` is written on a command line."""
+    if isinstance(value, bool):
+        return flag(field if value else f"no_{field}")
+    if isinstance(value, (tuple, list)):
+        return f"{flag(field)} {' '.join(map(str, value))}".rstrip()
+    return f"{flag(field)} {value}"
+
+
+def ignored_flags(args: Any, fields: Iterable[str], why: str) -> list[str]:
+    """One line for each of `fields` that `args` sets away from its default, which the run ignores
+    (`why` says why): a flag the user gave that changes nothing must not look as if it did."""
+    default = type(args)()
+    return [f"{flag_text(f, getattr(args, f))} is ignored: {why}" for f in fields if getattr(args, f) != getattr(default, f)]
+
+
+def check_run_root(run_root: str) -> None:
+    """A one-line ValueError unless run directories can be made in `run_root` (made if missing):
+    checked before anything is built, so that an unusable folder is not found minutes later."""
+    path = os.path.abspath(run_root)
+    while not os.path.exists(path):
+        path = os.path.dirname(path)
+    if not os.path.isdir(path):
+        raise ValueError(f"--run-root {run_root} cannot hold run directories: {path} is not a folder; "
+                         "pass a folder (one that does not exist yet is made)")
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f"--run-root {run_root} cannot hold run directories: {path} is not writable; "
+                         "pass a folder you can write to")
+
+
+CONFIG_JSON = "config.json"
+"""The flags a run was started with, in its run directory; what --resume continues with."""
+
+
+def _type_name(hint: Any) -> str:
+    return hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")
+
+
+def _typed(value: Any, hint: Any) -> Any:
+    """`value` (read from JSON) as a value of the type `hint`, JSON lists as tuples; a TypeError if
+    it is not one. Covers the types Args fields use: bool, int, float, str, Optional, Literal, tuples."""
+    import types
+    import typing
+
+    origin, params = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in params:
+            return None
+        for p in params:
+            with contextlib.suppress(TypeError):
+                if p is not type(None):
+                    return _typed(value, p)
+    elif origin is Literal:
+        if value in params:
+            return value
+    elif origin is tuple and isinstance(value, (list, tuple)):
+        if len(params) == 2 and params[1] is Ellipsis:
+            return tuple(_typed(v, params[0]) for v in value)
+        if len(value) == len(params):
+            return tuple(_typed(v, p) for v, p in zip(value, params))
+    elif hint is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    elif hint in (bool, int, str) and type(value) is hint:
+        return value
+    raise TypeError(f"not {_type_name(hint)}")
+
+
+def config_args(cls: type, config: Mapping[str, Any], where: str, script: str) -> Any:
+    """`cls(**config)`, each value checked against its field's type; a one-line ValueError naming
+    `where` (the file it came from) for a key that `cls` lacks or a value of the wrong type."""
+    import typing
+
+    types_of = typing.get_type_hints(cls)
+    hints = {f.name: types_of[f.name] for f in dataclasses.fields(cls)}
+    unknown = sorted(set(config) - set(hints))
+    if unknown:
+        raise ValueError(f"{where} was not written by {script}: it sets {', '.join(unknown[:4])}"
+                         f"{' and more' if len(unknown) > 4 else ''}, which {script} does not know; "
+                         "use the script that wrote it")
+    values = {}
+    for name, value in config.items():
+        try:
+            values[name] = _typed(value, hints[name])
+        except TypeError:
+            raise ValueError(f"{where} is damaged: {name} is {value!r}, not of type {_type_name(hints[name])}; correct it "
+                             "(the run logged its flags to TensorBoard as text) or start a new run") from None
+    return cls(**values)
+
+
+def read_run_config(run_dir: str, cls: type, script: str, upgrade: Callable[[dict], dict] = dict) -> Any:
+    """The `cls` that `run_dir`/CONFIG_JSON holds (`config_args`), after `upgrade` has filled in
+    what older runs lack; one-line ValueErrors that name the file and what to do."""
+    path = os.path.join(run_dir, CONFIG_JSON)
+    if not os.path.isfile(path):
+        raise ValueError(f"{run_dir} has no {CONFIG_JSON}: pass a run directory that {script} wrote")
+    try:
+        with open(path) as f:
+            config = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path} is damaged ({type(e).__name__}: {e}); restore it from a copy (the run logged its "
+                         "flags to TensorBoard as text) or start a new run") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{path} is damaged (a JSON {type(config).__name__}, not the run's flags); restore it from a "
+                         "copy (the run logged its flags to TensorBoard as text) or start a new run")
+    return config_args(cls, upgrade(config), path, script)
+
+
+def write_run_config(run_dir: str, args: Any) -> None:
+    """`args` as `run_dir`/CONFIG_JSON (atomic; `resume` left out): what the run is, and what a
+    later resume continues with, the flags that an earlier resume changed included."""
+    config = dataclasses.asdict(dataclasses.replace(args, resume=None))
+    atomic_write_text(os.path.join(run_dir, CONFIG_JSON), json.dumps(config, indent=2))
+
+
+def resumed_args(args: Any, script: str, resumable: Sequence[str], upgrade: Callable[[dict], dict] = dict) -> Any:
+    """What a resume of `args.resume` runs: its CONFIG_JSON (`read_run_config`), with the
+    `resumable` fields of `args`."""
+    saved = read_run_config(args.resume, type(args), script, upgrade)
+    return dataclasses.replace(saved, resume=args.resume, **{k: getattr(args, k) for k in resumable})
+
+
+def parse_args(cls: type, argv: Sequence[str] | None, script: str, resumable: Sequence[str],
+               upgrade: Callable[[dict], dict] = dict) -> Any:
+    """The `cls` of a command line (tyro; `argv` None: sys.argv). With `--resume RUN` the run's
+    CONFIG_JSON gives the defaults: a flag not given keeps the run's value, and a flag given, even
+    at its default value, replaces it where it is in `resumable`; any other flag given is ignored,
+    with one line on stderr that says so."""
+    args = tyro.cli(cls, args=argv)
+    if args.resume is None:
+        return args
+    saved = read_run_config(args.resume, cls, script, upgrade)
+    given = tyro.cli(cls, args=argv, default=dataclasses.replace(saved, resume=args.resume))
+    kept = {}
+    for f in dataclasses.fields(cls):
+        value, old = getattr(given, f.name), getattr(saved, f.name)
+        if f.name not in (*resumable, "resume") and value != old:
+            print(f"{script}: {flag_text(f.name, value)} is ignored: {args.resume} continues with its own "
+                  f"{flag_text(f.name, old)} ({flag('resume')} in --help lists the flags a resume may change)",
+                  file=sys.stderr)
+            kept[f.name] = old
+    return dataclasses.replace(given, **kept)
+
+
 def check_seeds_and_replay(args: Any) -> None:
     """The checks rhpo_mjx and sacx_mjx share (their Args name these fields alike)."""
     if args.batch_size > args.replay_size or args.num_envs > args.replay_size:
@@ -210,6 +385,18 @@ def require_wandb() -> None:
     except ImportError:
         raise ValueError("--track needs the wandb package: pip install -e \".[track]\" (or leave --track off; "
                          "TensorBoard logs are written either way)") from None
+
+
+def start_wandb(args: Any, run_dir: str, config: dict) -> Callable[[], None]:
+    """Starts the W&B run of --track (before the first TensorBoard writer, whose event files it
+    mirrors: CleanRL's order); returns the function that ends it. Its id is the run directory's
+    name, so that a resume continues the same W&B run instead of starting one without the past."""
+    import wandb
+
+    name = os.path.basename(os.path.normpath(run_dir))
+    wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=config,
+               name=name, id=name, resume="allow", save_code=True)
+    return wandb.finish
 
 
 CHECKPOINT_EVERY_S = 600.0
@@ -259,26 +446,32 @@ def keep_redrawing(bar, every_s: float = 10.0) -> Callable[[], None]:
 QUIET_LOGGERS = ("absl",)
 
 
-class _BelowErrorTo(logging.Filter):
-    """Lets ERROR and above through; writes the rest to a file (or drops them)."""
+THIRD_PARTY_LOG = "third_party.log"
+"""Where in a run directory the warnings of `QUIET_LOGGERS` go (`quiet_third_party`)."""
+_LOG_FORMAT = logging.Formatter("%(levelname)s %(name)s %(message)s")
 
-    def __init__(self, path: str | None):
+
+class _ToFile(logging.Filter):
+    """Lets records at level `through` and above pass; writes the others to a file (or drops them)."""
+
+    def __init__(self, path: str | None, through: int):
         super().__init__()
-        self.path = path
+        self.path, self.through = path, through
 
     def filter(self, record: logging.LogRecord) -> bool:
-        if record.levelno >= logging.ERROR:
+        if record.levelno >= self.through:
             return True
         if self.path:
             with contextlib.suppress(OSError), open(self.path, "a") as f:
-                f.write(f"{record.levelname} {record.name} {record.getMessage()}\n")
+                f.write(_LOG_FORMAT.format(record) + "\n")
         return False
 
 
-def quiet_third_party(log_path: str | None = None) -> Callable[[], None]:
+def quiet_third_party(log_path: str | None = None, errors_too: bool = False) -> Callable[[], None]:
     """Keeps warnings of `QUIET_LOGGERS` off the terminal (the progress bar) from now on: they go
-    to `log_path` (or nowhere); their errors still print. Returns the function that undoes it."""
-    flt = _BelowErrorTo(log_path)
+    to `log_path` (or nowhere); their errors still print unless `errors_too`. Returns the function
+    that undoes it."""
+    flt = _ToFile(log_path, logging.CRITICAL + 1 if errors_too else logging.ERROR)
     loggers = [logging.getLogger(name) for name in QUIET_LOGGERS]
     for lg in loggers:
         lg.addFilter(flt)
@@ -288,6 +481,144 @@ def quiet_third_party(log_path: str | None = None) -> Callable[[], None]:
             lg.removeFilter(flt)
 
     return undo
+
+
+def _closed_loop_reports_to(log_path: str) -> None:
+    """From now on, the unraisable "Event loop is closed" errors go to `log_path`: after a failed
+    orbax read or write, the TensorStore operations still in flight report into orbax's closed
+    event loop, one traceback each (about 300 when a disk filled during a SelMo checkpoint)."""
+    previous = sys.unraisablehook
+
+    def hook(report) -> None:
+        if isinstance(report.exc_value, RuntimeError) and "Event loop is closed" in str(report.exc_value):
+            with contextlib.suppress(OSError), open(log_path, "a") as f:
+                f.write(f"unraisable {report.exc_value!r}\n")
+        else:
+            previous(report)
+
+    sys.unraisablehook = hook
+
+
+class Stopped(Exception):
+    """A run stopped by SIGINT or SIGTERM once its checkpoint was written (`stop_on_signals`); the
+    command exits with 128 + `signum` (130, 143), as a shell reports a process the signal killed."""
+
+    def __init__(self, signum: int, iteration: int, resume_command: str):
+        import signal
+
+        super().__init__(f"stopped by {signal.Signals(signum).name} at iteration {iteration}, with its checkpoint; "
+                         f"continue with: {resume_command}")
+        self.signum = signum
+
+
+def stop_notice(signal_name: str, started: bool, iteration_s: float | None) -> str:
+    """The line printed as soon as a stop signal arrives: when the run will stop, and how to stop it now."""
+    if not started:
+        when = "once the compile ends (no iteration starts)"
+    else:
+        took = "under a second" if iteration_s and iteration_s < 1 else f"about {duration_text(iteration_s or 0)}"
+        when = "after the iteration in flight" + (f" (one takes {took} here)" if iteration_s else "")
+    return f"{signal_name}: the run stops {when} and writes a checkpoint; Ctrl-C again exits now, without one"
+
+
+def stop_on_signals(notice: Callable[[str], str]) -> tuple[Callable[[], int], Callable[[], None]]:
+    """From now on the first SIGINT or SIGTERM only asks the run to stop; returns (`received`,
+    `undo`): `received()` is that signal's number, or 0. The line `notice(signal name)` is printed
+    at once, and a second SIGINT ends the process at once (exit status 130), without a checkpoint.
+
+    Python runs signal handlers in the main thread only between bytecodes, so not while a compiled
+    iteration holds it for minutes (a CPU). The C-level handler also writes the signal's number to
+    a pipe (`signal.set_wakeup_fd`), and a thread that waits on that pipe prints and exits."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
+        return (lambda: 0), (lambda: None)
+    received: list[int] = []
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+    previous_fd = signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+    previous = {s: signal.signal(s, lambda *_: None) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def say(line: str) -> None:
+        from tqdm import tqdm
+
+        tqdm.write(line, file=sys.stderr)  # above the progress bar, not inside it
+
+    def watch() -> None:
+        while (byte := os.read(read_fd, 1)) != b"\0":
+            signum = byte[0]
+            if signum not in previous:
+                continue
+            if not received:
+                received.append(signum)
+                say(notice(signal.Signals(signum).name))
+            elif signum == signal.SIGINT:
+                say("SIGINT again: exiting now, without a checkpoint")
+                sys.stderr.flush()
+                os._exit(128 + signum)
+
+    thread = threading.Thread(target=watch, name="stop-on-signals", daemon=True)
+    thread.start()
+
+    def undo() -> None:
+        signal.set_wakeup_fd(previous_fd)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        os.write(write_fd, b"\0")
+        thread.join()
+        os.close(read_fd)
+        os.close(write_fd)
+
+    return (lambda: received[0] if received else 0), undo
+
+
+def os_error_text(e: OSError) -> str:
+    """One line for a failed write or read: what, where, and what to do."""
+    where = f" ({e.filename})" if e.filename else ""
+    if e.errno == errno.ENOSPC:
+        return (f"{e.strerror}{where}: free space on that disk; a run continues from its last checkpoint with "
+                "--resume RUN (the checkpoints written so far are intact)")
+    return f"{e.strerror or e}{where}"
+
+
+def run_command(script: str, run: Callable[[], Any]) -> Any:
+    """`run()` (a training or evaluation), ending the way a command line should: bad input and
+    damaged files (ValueError, KeyError) and failed writes (OSError: a full disk) as one line
+    `SCRIPT: error: ...` and exit status 1; a signal's stop (`Stopped`) as its one line and exit
+    status 128 + signal; a Ctrl-C outside training as one line and exit status 130, at once (the
+    computation in flight would otherwise hold the exit for minutes on a CPU)."""
+    try:
+        return run()
+    except Stopped as e:
+        print(f"{script}: {e}", file=sys.stderr)
+        raise SystemExit(128 + e.signum) from None
+    except (ValueError, KeyError) as e:
+        raise SystemExit(f"{script}: error: {e}") from None
+    except OSError as e:
+        raise SystemExit(f"{script}: error: {os_error_text(e)}") from None
+    except KeyboardInterrupt:
+        print(f"{script}: interrupted (Ctrl-C); the checkpoints written so far are intact", file=sys.stderr, flush=True)
+        os._exit(130)
+
+
+def summary_writer(run_dir: str):
+    """A TensorBoard writer of `run_dir`, in an event file no other writer shares: tensorboardX
+    names event files by the second and opens them with "wb", so a second writer of the same folder
+    in the same second (a resume right after a stop) would empty the first one's file."""
+    from tensorboardX import SummaryWriter
+
+    return SummaryWriter(run_dir, filename_suffix=f".{os.getpid()}.{time.time_ns()}")
+
+
+def flush_writer(writer):
+    """Everything `writer` was given, on disk, before a checkpoint says the run got that far (else
+    a kill after the checkpoint leaves a hole in the curves that no resume fills); returns the
+    writer to log to from now on. tensorboardX's flush() misses what still waits in its queue for
+    the writer thread; close() drains it, so this closes `writer` and opens a new event file.
+    W&B (--track) mirrors the event files."""
+    writer.close()
+    return summary_writer(writer.logdir)
 
 
 # What an iteration of selmo_mjx.py costs on a 2-core CPU (jaxlib 0.10.2), measured:
@@ -385,6 +716,9 @@ def code_version(script: str | None = None) -> str:
 
 def _read_manifest(path: str) -> dict:
     mpath = os.path.join(path, _MANIFEST)
+    if os.path.isdir(path) and not os.path.exists(mpath) and any(n.startswith("chunk_") for n in os.listdir(path)):
+        raise BankError(f"snapshot bank {path} is damaged ({_MANIFEST} missing, its chunks are there); "
+                        "restore it from an intact copy")
     if not os.path.isdir(path) or not os.path.exists(mpath):
         raise BankError(f"no snapshot bank at {path}: pass the bank folder a selmo_mjx.py run wrote (runs/<run>/bank)")
     try:
@@ -434,6 +768,36 @@ def bank_append(path: str, stacked_params, episodes: Sequence[int], wall_times: 
     return sum(len(c["episodes"]) for c in manifest["chunks"])
 
 
+def _kept_chunks(path: str, num_snapshots: int) -> tuple[dict, list]:
+    """(manifest, the chunks that hold its first `num_snapshots` snapshots), each chunk checked
+    against its checksum; a one-line BankError if the bank is missing, damaged or shorter."""
+    if not os.path.exists(os.path.join(path, _MANIFEST)):
+        raise BankError(f"snapshot bank {path} is damaged ({_MANIFEST} missing); restore it from an intact copy")
+    manifest = _read_manifest(path)
+    kept, total = [], 0
+    for c in manifest["chunks"]:
+        if total + len(c["episodes"]) > num_snapshots:
+            break
+        kept.append(c)
+        total += len(c["episodes"])
+    listed = sum(len(c["episodes"]) for c in manifest["chunks"])
+    if listed < num_snapshots:
+        raise BankError(f"snapshot bank {path} is damaged ({_MANIFEST} lists {listed} snapshots, the checkpoint "
+                        f"{num_snapshots}); restore the bank from an intact copy")
+    if total != num_snapshots:
+        raise BankError(f"snapshot bank {path} is damaged (no chunk of {_MANIFEST} ends at snapshot {num_snapshots}, "
+                        "where the checkpoint does); restore the bank from an intact copy")
+    for c in kept:
+        _chunk_bytes(path, c)
+    return manifest, kept
+
+
+def bank_check(path: str, num_snapshots: int) -> None:
+    """Refuses (one-line BankError) a bank whose first `num_snapshots` snapshots, those a resumed
+    checkpoint counts, are not all there and intact; changes nothing (`bank_truncate` cuts it)."""
+    _kept_chunks(path, num_snapshots)
+
+
 def bank_truncate(path: str, num_snapshots: int) -> None:
     """Keep only the first `num_snapshots` snapshots (chunk granularity; used on resume).
 
@@ -442,17 +806,7 @@ def bank_truncate(path: str, num_snapshots: int) -> None:
     no longer lists are deleted: the snapshots taken after the checkpoint, and a chunk written
     just before a kill that never got into the manifest.
     """
-    manifest = _read_manifest(path)
-    kept, total = [], 0
-    for c in manifest["chunks"]:
-        if total + len(c["episodes"]) > num_snapshots:
-            break
-        kept.append(c)
-        total += len(c["episodes"])
-    if total != num_snapshots:
-        raise BankError(f"bank {path} cannot be cut at {num_snapshots} snapshots (chunk boundary)")
-    for c in kept:
-        _chunk_bytes(path, c)
+    manifest, kept = _kept_chunks(path, num_snapshots)
     manifest["chunks"] = kept
     atomic_write_bytes(os.path.join(path, _MANIFEST), json.dumps(manifest).encode())
     listed = {c["file"] for c in kept}
@@ -555,10 +909,11 @@ def _ckpt_manager(run_dir: str, create: bool):
     import orbax.checkpoint as ocp
 
     return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, CHECKPOINTS)),
-                                 options=ocp.CheckpointManagerOptions(max_to_keep=2, create=create))
+                                 options=ocp.CheckpointManagerOptions(max_to_keep=2, create=create),
+                                 item_handlers={"state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()})
 
 
-@jax.jit
+@_jit()
 def _checksums(leaves):
     """A wrapping uint32 sum of every leaf's bits: orbax stores no checksum, and a flipped bit in
     a replay or in params would otherwise restore silently."""
@@ -575,6 +930,13 @@ def _checksums(leaves):
     return [one(x) for x in leaves]
 
 
+def _size_text(num_bytes: float) -> str:
+    for unit, size in (("GB", 2**30), ("MB", 2**20)):
+        if num_bytes >= size:
+            return f"{num_bytes / size:.1f} {unit}"
+    return f"{num_bytes / 2**10:.1f} KB"
+
+
 def save_checkpoint(run_dir: str, step: int, state: Any, meta: dict) -> None:
     """Write `state` (any pytree of arrays) and `meta` (JSON) as checkpoint `step` of `run_dir`.
 
@@ -583,16 +945,38 @@ def save_checkpoint(run_dir: str, step: int, state: Any, meta: dict) -> None:
     and every file's sha256 next to it, so that restore refuses a damaged checkpoint before orbax
     reads it: a failed orbax read raises one error but leaves thousands of lines of
     asyncio/TensorStore tracebacks on the terminal as the rest of its reads fail after it.
+
+    A disk without room for the state's bytes is refused before orbax writes (an OSError ENOSPC
+    whose one line says so): a write that fails halfway leaves hundreds of lines of orbax thread
+    tracebacks. Those of a failure that still happens go to the run's THIRD_PARTY_LOG.
     """
     import orbax.checkpoint as ocp
 
     # Zero-size leaves (unused mjx.Data fields) cannot be saved; restore rebuilds them.
     leaves = {f"{i:05d}": x for i, x in enumerate(jax.tree.leaves(state)) if x.size}
+    where = os.path.join(run_dir, CHECKPOINTS, str(step))
+    os.makedirs(run_dir, exist_ok=True)
+    need, free = sum(x.nbytes for x in leaves.values()), shutil.disk_usage(run_dir).free
+    if free < need:
+        raise OSError(errno.ENOSPC, f"No space left on device for a checkpoint of {_size_text(need)} "
+                                    f"({_size_text(free)} free)", where)
     meta = {**meta, "checksums": [int(c) for c in jax.device_get(_checksums(list(leaves.values())))]}
-    with _ckpt_manager(run_dir, create=True) as mgr:
-        mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(leaves), meta=ocp.args.JsonSave(meta)), force=True)
-        mgr.wait_until_finished()
-    write_file_digests(os.path.join(run_dir, CHECKPOINTS, str(step)))
+    log = os.path.join(run_dir, THIRD_PARTY_LOG)
+    restore_logs = quiet_third_party(log, errors_too=True)
+    try:
+        with _ckpt_manager(run_dir, create=True) as mgr:
+            mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(leaves), meta=ocp.args.JsonSave(meta)),
+                     force=True)
+            mgr.wait_until_finished()
+    except Exception as e:  # orbax/tensorstore raise many types
+        _closed_loop_reports_to(log)
+        if "No space left on device" in str(e):
+            raise OSError(errno.ENOSPC, "No space left on device", where) from None
+        raise CheckpointError(f"checkpoint {where} could not be written ({type(e).__name__}: "
+                              f"{(str(e).splitlines() or [''])[0][:120]}); details in {log}") from None
+    finally:
+        restore_logs()
+    write_file_digests(where)
 
 
 def latest_checkpoint(run_dir: str, script: str) -> int:
@@ -609,36 +993,74 @@ def latest_checkpoint(run_dir: str, script: str) -> int:
     return step
 
 
-def restore_checkpoint(run_dir: str, template: Any, script: str) -> tuple[Any, dict]:
-    """The latest checkpoint of `run_dir` shaped like `template` (arrays, or shapes from
-    jax.eval_shape), and its meta; a one-line CheckpointError if missing, damaged or of another
-    config. `script` names the command to rerun in the message for a run without a checkpoint."""
+def _damaged(where: str, problem: str) -> CheckpointError:
+    return CheckpointError(f"{where} is damaged ({problem}); delete that folder to fall back to the previous one")
+
+
+def checkpoint_to_resume(run_dir: str, script: str) -> tuple[int, dict]:
+    """(step, meta) of the checkpoint a resume of `run_dir` continues from, its files checked
+    against their sha256: what a resume checks before it builds anything, so that a run without a
+    checkpoint or with a damaged one is refused with one line in seconds, not after a compile.
+    `script` names the command to rerun in the message for a run without a checkpoint."""
     import orbax.checkpoint as ocp
 
     step = latest_checkpoint(run_dir, script)
     where = f"checkpoint {run_dir}/{CHECKPOINTS}/{step}"
     problem = file_digest_problem(os.path.join(run_dir, CHECKPOINTS, str(step)))
     if problem:
-        raise CheckpointError(f"{where} is damaged ({problem}); delete that folder to fall back to the previous one")
+        raise _damaged(where, problem)
+    restore_logs = quiet_third_party(os.path.join(run_dir, THIRD_PARTY_LOG), errors_too=True)
+    try:
+        with _ckpt_manager(run_dir, create=False) as mgr:
+            meta = dict(mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"])
+    except Exception as e:  # orbax raises many types; all mean the same to a user
+        raise _damaged(where, f"its meta is unreadable: {type(e).__name__}") from None
+    finally:
+        restore_logs()
+    return step, meta
+
+
+def restore_checkpoint(run_dir: str, template: Any, script: str, step: int | None = None) -> tuple[Any, dict]:
+    """Checkpoint `step` of `run_dir` (one that `checkpoint_to_resume` checked; None: the latest,
+    checked here) shaped like `template` (arrays, or shapes from jax.eval_shape), and its meta; a
+    one-line CheckpointError if missing, damaged or of another config. `script` names the command
+    to rerun in the message for a run without a checkpoint."""
+    import orbax.checkpoint as ocp
+
+    if step is None:
+        step = checkpoint_to_resume(run_dir, script)[0]
+    where = f"checkpoint {run_dir}/{CHECKPOINTS}/{step}"
     t_leaves, treedef = jax.tree.flatten(template)
     default = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     abstract = {f"{i:05d}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None) or default)
                 for i, x in enumerate(t_leaves) if x.size}
-    with _ckpt_manager(run_dir, create=False) as mgr:
-        try:
+    log = os.path.join(run_dir, THIRD_PARTY_LOG)
+    restore_logs = quiet_third_party(log, errors_too=True)
+    try:
+        with _ckpt_manager(run_dir, create=False) as mgr:
+            # Shapes first: orbax reading arrays of other shapes fails only after TensorStore has
+            # printed its errors (an unraisable traceback per array).
+            stored = mgr.item_metadata(step)["state"]
+            if set(stored) != set(abstract) or any(tuple(stored[k].shape) != a.shape or stored[k].dtype != a.dtype
+                                                   for k, a in abstract.items()):
+                raise CheckpointError(f"{where} does not match this config (the state's shapes differ): resume it "
+                                      "with the flags it was written with")
             out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
                                                             meta=ocp.args.JsonRestore()))
-        except Exception as e:  # orbax/tensorstore raise many types; all mean the same to a user
-            msg = (str(e).splitlines() or [""])[0][:80]
-            raise CheckpointError(f"{where} is damaged or from another config ({type(e).__name__}: {msg}); "
-                                  "delete that folder to fall back to the previous one") from None
+    except CheckpointError:
+        raise
+    except Exception as e:  # orbax/tensorstore raise many types; all mean the same to a user
+        _closed_loop_reports_to(log)
+        msg = (str(e).splitlines() or [""])[0][:80]
+        raise CheckpointError(f"{where} is damaged or from another config ({type(e).__name__}: {msg}); "
+                              "delete that folder to fall back to the previous one") from None
+    finally:
+        restore_logs()
     stored = [out["state"][k] for k in abstract]
     meta = dict(out["meta"])
     checksums = meta.pop("checksums", None)  # None: an rhpo_mjx.py checkpoint from before they were stored
     if checksums is not None and [int(c) for c in jax.device_get(_checksums(stored))] != checksums:
-        raise CheckpointError(f"{where} is damaged (checksum mismatch); delete that folder to fall back to the previous one")
-    if any(x.shape != a.shape or x.dtype != a.dtype for x, a in zip(stored, abstract.values())):
-        raise CheckpointError(f"{where} does not match this config")
+        raise _damaged(where, "checksum mismatch")
     # Zero-size leaves: the template's own, or new ones placed like the rest (all committed to a
     # device, so that a jitted function called with the restored state does not compile anew).
     leaves = [out["state"][f"{i:05d}"] if x.size else x if isinstance(x, jax.Array)
@@ -666,8 +1088,6 @@ def offscreen_gl_problem(backend: str | None = None) -> str | None:
     The context is made in a child process: a missing library fails there without the noise of a
     half-built context's destructor, and a broken driver cannot take this process down with it.
     """
-    import sys
-
     backend = (backend or os.environ.get("MUJOCO_GL") or "glfw").lower()
     code = ("import os, sys\ntry:\n    import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()\n"
             "except Exception as e:\n    print(f'{type(e).__name__}: {e}', flush=True); os._exit(1)")
@@ -720,7 +1140,7 @@ def _behaviour_features_fn(env) -> Callable:
     return lambda state: jnp.zeros((0,), jnp.float32)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 4))
+@_jit(static_argnums=(0, 1, 4))
 def _evaluate_chunk(env, policy_fn, stacked_params, key, num_rollouts):
     """(returns (S, R, tasks), lengths (S, R), features0, feature_sum, feature_sq (S, R, F)) of S
     stacked snapshots x R rollouts, one XLA job.
@@ -858,7 +1278,7 @@ def evaluate_policies(
     return results
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
+@_jit(static_argnums=(0, 1))
 def _rollout_jit(env, policy_fn, params, key):
     state = env.reset(key)
 
@@ -1474,6 +1894,10 @@ def write_video(path: str | os.PathLike, frames: Sequence[np.ndarray], fps: floa
     """
     import imageio.v2 as imageio
 
+    # imageio-ffmpeg starts ffmpeg in its own process group through a Python preexec_fn, which makes
+    # the child run Python code between fork and exec: JAX then warns that fork() may deadlock.
+    # Without it ffmpeg shares the process group, so a Ctrl-C reaches it too, as it does this process.
+    os.environ.setdefault("IMAGEIO_FFMPEG_NO_PREVENT_SIGINT", "1")
     frames = [np.asarray(f, dtype=np.uint8) for f in frames]
     if not frames:
         raise ValueError("no frames to write")
@@ -1649,6 +2073,8 @@ def read_scalars(run_dir: str | os.PathLike, prefixes: Sequence[str] = ()) -> di
         pos = 0
         while pos + 12 <= len(data):  # record: u64 length, u32 crc, payload, u32 crc
             (n,) = struct.unpack("<Q", data[pos:pos + 8])
+            if pos + 12 + n + 4 > len(data):  # the last record, cut off by a kill: TensorBoard skips it too
+                break
             event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
             for v in event.summary.value:
                 if v.HasField("simple_value") and (not prefixes or v.tag.startswith(tuple(prefixes))):

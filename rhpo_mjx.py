@@ -51,23 +51,15 @@ snapshot bank it reads).
 
 from __future__ import annotations
 
-import os
-
-import envs  # noqa: E402,F401  (sets XLA's CPU flag where this jaxlib knows it; see envs/__init__)
-
+import contextlib
 import dataclasses
 import hashlib
 import json
 import math
+import os
 import sys
 import time
 from typing import Any, Literal, NamedTuple, Optional, Sequence
-
-import flax.linen as nn
-import jax
-import jax.numpy as jnp
-import numpy as np
-import optax
 
 import common
 
@@ -93,7 +85,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """W&B entity (team)."""
     resume: Optional[str] = None
-    """Run directory to continue exactly; its config is used, overridden only by RUN_LENGTH_FLAGS."""
+    """Run directory to continue exactly, with its own config; of the flags given, only --total-env-steps, --checkpoint-every(-s), --track and --wandb-* change it."""
 
     # -- skills --
     bank: Optional[str] = None
@@ -203,11 +195,34 @@ class Args:
 
 
 RUN_LENGTH_FLAGS = ("total_env_steps", "checkpoint_every", "checkpoint_every_s", "track")
+# What --resume takes from the command line; every other flag keeps the run's value.
+RESUMABLE = RUN_LENGTH_FLAGS + ("wandb_project_name", "wandb_entity")
 # Fields that change nothing a jitted function computes (run bookkeeping, skill choice).
-_NOT_COMPUTATION = set(RUN_LENGTH_FLAGS) | {"exp_name", "seed", "run_root", "resume", "wandb_project_name",
-                                             "wandb_entity", "bank", "phase", "early", "mid", "late",
-                                             "skill_seed", "allow_partial_interval", "eval_every",
-                                             "eval_rollouts"}
+_NOT_COMPUTATION = set(RESUMABLE) | {"exp_name", "seed", "run_root", "resume", "bank", "phase", "early", "mid", "late",
+                                     "skill_seed", "allow_partial_interval", "eval_every", "eval_rollouts"}
+# The skill flags each --phase does not read.
+PHASE_IGNORES = {"none": ("bank", "num_skills", "skill_seed", "allow_partial_interval", "early", "mid", "late"),
+                 "auto": ("skill_seed", "allow_partial_interval", "early", "mid", "late"),
+                 "early": ("mid", "late"), "mid": ("early", "late"), "late": ("early", "mid")}
+
+
+def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
+    """The Args of a command line (default sys.argv); with --resume RUN, RUN's config with the
+    RESUMABLE flags that were given (`common.parse_args`)."""
+    return common.parse_args(Args, argv, "rhpo_mjx.py", RESUMABLE)
+
+
+if __name__ == "__main__" and {"-h", "--help"} & set(sys.argv[1:]):
+    parse_args()  # prints the help and exits before JAX and MJX load, which takes seconds
+
+# XLA's CPU fusion emitters blow up on kinematic chains (DESIGN.md): importing envs sets XLA's CPU
+# flag where this jaxlib knows it (envs/__init__), which must happen before JAX makes its backend.
+import envs  # noqa: E402
+import flax.linen as nn  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
 
 
 # =============================================================================================
@@ -977,28 +992,31 @@ def make_spec(args: Args, env, skills: Skills) -> Spec:
                 int(env.episode_length))
 
 
-def _resume_args(cli: Args) -> Args:
-    path = os.path.join(cli.resume, "config.json")
-    if not os.path.exists(path):
-        raise ValueError(f"{cli.resume} has no config.json: pass a run directory that rhpo_mjx.py wrote")
-    with open(path) as f:
-        saved = json.load(f)
-    fields = {f.name: f for f in dataclasses.fields(Args)}
-    default = Args()
-    kw = {}
-    for k, v in saved.items():
-        if k in fields:
-            kw[k] = tuple(v) if isinstance(getattr(default, k), tuple) and v is not None else v
-    args = Args(**kw)
-    changes = {k: getattr(cli, k) for k in RUN_LENGTH_FLAGS if getattr(cli, k) != getattr(default, k)}
-    return dataclasses.replace(args, resume=cli.resume, **changes)
-
-
 def _tree_digest(tree) -> str:
     h = hashlib.sha256()
     for x in jax.tree.leaves(tree):
         h.update(np.ascontiguousarray(np.asarray(x)).tobytes())
     return h.hexdigest()[:16]
+
+
+SKILLS_JSON = "skills.json"
+"""The skills a run was started with (bank, phase, positions, episodes, digest), in its run directory."""
+
+
+def check_skills(run_dir: str, skills: Skills) -> None:
+    """Refuses (one line) to resume `run_dir` with skills other than those its SKILLS_JSON records,
+    before anything is built: the bank changed or moved since the run started."""
+    path = os.path.join(run_dir, SKILLS_JSON)
+    if not os.path.exists(path):  # a run directory of a version before skills.json: the restore checks
+        return
+    try:
+        with open(path) as f:
+            digest = json.load(f)["digest"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path} is damaged ({type(e).__name__}: {e}); restore it from a copy") from None
+    if digest != _tree_digest(skills.params):
+        raise ValueError(f"the bank's snapshots {list(skills.indices)} differ from the skills {run_dir} was trained "
+                         f"with ({SKILLS_JSON}; bank changed or moved?)")
 
 
 def seed_state(ts: TrainState, i: int, num_envs: int) -> TrainState:
@@ -1014,17 +1032,38 @@ def stack_skills(skills: Sequence[Skills]):
     return jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *[sk.params for sk in skills])
 
 
+def ignored(args: Args) -> list[str]:
+    """One line for each flag given that this run does not read (PHASE_IGNORES), and for a
+    learning start that the replay size caps."""
+    why = {"none": "--phase none uses no skills", "auto": "--phase auto picks the skills that cover the bank's behaviours"}
+    notes = common.ignored_flags(args, PHASE_IGNORES[args.phase], why.get(args.phase, f"--phase {args.phase} draws "
+                                                                                     f"from --{args.phase}"))
+    if args.learning_starts > args.replay_size:
+        notes.append(f"--learning-starts {args.learning_starts} exceeds --replay-size {args.replay_size}: the learner "
+                     "starts once the replay is full")
+    return notes
+
+
 def train(args: Args, progress: bool = True) -> str:
-    """Run (or resume) an RHPO experiment; returns its (first seed's) run directory."""
-    from tensorboardX import SummaryWriter
+    """Run (or resume) an RHPO experiment; returns its (first seed's) run directory. A resume
+    (`args.resume`) takes every field from the run's config.json except the RESUMABLE ones, which
+    come from `args` (`parse_args` gives them the run's values unless a command line sets them).
+    SIGINT or SIGTERM stops the run after the iteration in flight, with a checkpoint, and raises
+    common.Stopped."""
     from tqdm import tqdm
 
     resuming = args.resume is not None
-    if resuming:
-        args = _resume_args(args)
+    if resuming:  # every check a resume can fail, before anything is built: seconds, not a compile
+        args = common.resumed_args(args, "rhpo_mjx.py", RESUMABLE)
+        step, _ = common.checkpoint_to_resume(args.resume, "rhpo_mjx.py")
+    else:
+        common.check_run_root(args.run_root)
     if args.exp_name is None:
         args = dataclasses.replace(args, exp_name=f"rhpo_{args.phase}")
     validate_args(args)
+    if not resuming:
+        for line in ignored(args):
+            print(f"rhpo_mjx.py: {line}", file=sys.stderr)
     env = make_env(args)  # unknown env / bad override -> ValueError
     # Each seed as a run of its own: its config (what a resume of its directory reads) and skills.
     seed_args = [dataclasses.replace(args, seed=args.seed + i, num_seeds=1) for i in range(args.num_seeds)]
@@ -1032,6 +1071,8 @@ def train(args: Args, progress: bool = True) -> str:
         skills = [load_skills(args, env.observation_size, env.action_size)] * args.num_seeds
     else:
         skills = [load_skills(a, env.observation_size, env.action_size) for a in seed_args]
+    if resuming:
+        check_skills(args.resume, skills[0])
     spec = make_spec(args, env, skills[0])
     fns = build(args, spec)
     if resuming:
@@ -1044,8 +1085,8 @@ def train(args: Args, progress: bool = True) -> str:
                 raise ValueError(f"run directory {run_dir} exists; wait a second or change --exp-name")
         for run_dir, a, sk in zip(run_dirs, seed_args, skills):
             os.makedirs(run_dir)
-            common.atomic_write_text(os.path.join(run_dir, "config.json"), json.dumps(dataclasses.asdict(a), indent=2))
-            common.atomic_write_text(os.path.join(run_dir, "skills.json"), json.dumps(dict(
+            common.write_run_config(run_dir, a)
+            common.atomic_write_text(os.path.join(run_dir, SKILLS_JSON), json.dumps(dict(
                 bank=sk.bank_path and os.path.abspath(sk.bank_path), phase=args.phase, interval=phase_interval(args),
                 indices=list(sk.indices), episodes=list(sk.episodes), digest=_tree_digest(sk.params)), indent=2))
     config = {k: v for k, v in dataclasses.asdict(args).items() if k != "resume"}
@@ -1056,69 +1097,78 @@ def train(args: Args, progress: bool = True) -> str:
                 rows=[[] for _ in seed_args],
                 eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 7)).tolist())
     if resuming:
-        ts, saved = common.restore_checkpoint(run_dirs[0], ts, "rhpo_mjx.py")
+        ts, saved = common.restore_checkpoint(run_dirs[0], ts, "rhpo_mjx.py", step)
         host.update(saved, episodes=[saved["episodes"]], rows=[saved["rows"]])
         if _tree_digest(jax.tree.map(lambda x: x[0], ts.frozen)) != _tree_digest(skills[0].params):
             raise ValueError(f"the bank's snapshots {list(skills[0].indices)} differ from the skills {run_dirs[0]} "
                              "was trained with (bank changed or moved?)")
+        common.write_run_config(run_dirs[0], args)  # with the flags this resume changed, for the next one
 
-    if args.track:
-        import wandb
+    cleanup = contextlib.ExitStack()  # undone in reverse order however the run ends
+    with cleanup:
+        if args.track:
+            cleanup.callback(common.start_wandb(args, run_dirs[0], config))
+        writers = [common.summary_writer(d) for d in run_dirs]
+        cleanup.callback(lambda: [w.close() for w in writers])  # the writers of the moment (`save` replaces them)
+        if not resuming:
+            together = f" (trained in one process with seeds {[a.seed for a in seed_args]})" if args.num_seeds > 1 else ""
+            for w, a, sk in zip(writers, seed_args, skills):
+                w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
+                    f"|{k}|{v}|" for k, v in {**config, "seed": a.seed}.items()) + together)
+                w.add_text("skills", f"phase {args.phase}, bank positions {list(sk.indices)}, episodes {list(sk.episodes)}")
+        started, iteration_s = [False], [None]  # for the line a stop signal prints
+        stop_signal, undo_signals = common.stop_on_signals(
+            lambda name: common.stop_notice(name, started[0], iteration_s[0]))
+        cleanup.callback(undo_signals)
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=config,
-                   name=os.path.basename(run_dirs[0]), save_code=True, resume="allow")
-    writers = [SummaryWriter(d) for d in run_dirs]
-    if not resuming:
-        together = f" (trained in one process with seeds {[a.seed for a in seed_args]})" if args.num_seeds > 1 else ""
-        for w, a, sk in zip(writers, seed_args, skills):
-            w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
-                f"|{k}|{v}|" for k, v in {**config, "seed": a.seed}.items()) + together)
-            w.add_text("skills", f"phase {args.phase}, bank positions {list(sk.indices)}, episodes {list(sk.episodes)}")
+        steps_per_iter = args.num_envs * args.traj_len  # per seed
+        total_iters = math.ceil(args.total_env_steps / steps_per_iter)
+        K = fns["learner_steps"]
+        t0 = time.time()
+        if "compiled" not in fns:  # compile once per process and config, outside the timed loop
+            fns["compiled"] = fns["iteration"].lower(ts).compile()
+        iteration_fn = fns["compiled"]
+        for w in writers:
+            w.add_scalar("perf/compile_s", time.time() - t0, host["iteration"])
+        for run_dir, sk in zip(run_dirs, skills):
+            print(f"run {run_dir}: phase {args.phase}, skills at episodes {list(sk.episodes)}", file=sys.stderr)
+        print(f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, {K} learner steps per seed and "
+              f"iteration, {total_iters} iterations", file=sys.stderr)
 
-    steps_per_iter = args.num_envs * args.traj_len  # per seed
-    total_iters = math.ceil(args.total_env_steps / steps_per_iter)
-    K = fns["learner_steps"]
-    t0 = time.time()
-    if "compiled" not in fns:  # compile once per process and config, outside the timed loop
-        fns["compiled"] = fns["iteration"].lower(ts).compile()
-    iteration_fn = fns["compiled"]
-    for w in writers:
-        w.add_scalar("perf/compile_s", time.time() - t0, host["iteration"])
-    for run_dir, sk in zip(run_dirs, skills):
-        print(f"run {run_dir}: phase {args.phase}, skills at episodes {list(sk.episodes)}", file=sys.stderr)
-    print(f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, {K} learner steps per seed and "
-          f"iteration, {total_iters} iterations", file=sys.stderr)
+        def evaluate(ts):
+            key, k_eval = jax.random.split(jnp.asarray(host["eval_key"], jnp.uint32))
+            host["eval_key"] = np.asarray(key).tolist()
+            res = common.evaluate_policies(fns["env"], fns["eval_policy"], {"params": ts.params, "frozen": ts.frozen},
+                                           k_eval, args.eval_rollouts)
+            common.log_learning_curves(run_dirs, writers, host["rows"], res, args.task, fns["env"].task_names,
+                                       host["env_steps"], host["episodes"], host["wall_time"])
+            return float(np.mean(res[f"{args.task}_mean"]))
 
-    def evaluate(ts):
-        key, k_eval = jax.random.split(jnp.asarray(host["eval_key"], jnp.uint32))
-        host["eval_key"] = np.asarray(key).tolist()
-        res = common.evaluate_policies(fns["env"], fns["eval_policy"], {"params": ts.params, "frozen": ts.frozen},
-                                       k_eval, args.eval_rollouts)
-        common.log_learning_curves(run_dirs, writers, host["rows"], res, args.task, fns["env"].task_names,
-                                   host["env_steps"], host["episodes"], host["wall_time"])
-        return float(np.mean(res[f"{args.task}_mean"]))
+        last_save = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
 
-    last_save = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
+        def save(it):
+            for i, run_dir in enumerate(run_dirs):
+                writers[i] = common.flush_writer(writers[i])  # the curves reach at least as far as the checkpoint
+                meta = dict(host, episodes=host["episodes"][i], rows=host["rows"][i])
+                common.save_checkpoint(run_dir, it, seed_state(ts, i, args.num_envs), meta)
+            last_save[0] = time.time()
 
-    def save(it):
-        for i, run_dir in enumerate(run_dirs):
-            meta = dict(host, episodes=host["episodes"][i], rows=host["rows"][i])
-            common.save_checkpoint(run_dir, it, seed_state(ts, i, args.num_envs), meta)
-        last_save[0] = time.time()
-
-    start_iteration = host["iteration"]
-    bar = tqdm(total=total_iters * steps_per_iter * args.num_seeds,
-               initial=min(host["iteration"], total_iters) * steps_per_iter * args.num_seeds,
-               unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
-    last_return = host["rows"][0][-1]["eval_return_mean"] if host["rows"][0] else None
-    stop_redrawing = common.keep_redrawing(bar) if progress else (lambda: None)
-    restore_logs = common.quiet_third_party(os.path.join(run_dirs[0], "third_party.log"))
-    try:
-        while host["iteration"] < total_iters:
+        start_iteration = host["iteration"]
+        bar = tqdm(total=total_iters * steps_per_iter * args.num_seeds,
+                   initial=min(host["iteration"], total_iters) * steps_per_iter * args.num_seeds,
+                   unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
+        cleanup.callback(bar.close)
+        last_return = host["rows"][0][-1]["eval_return_mean"] if host["rows"][0] else None
+        if progress:
+            cleanup.callback(common.keep_redrawing(bar))
+        cleanup.callback(common.quiet_third_party(os.path.join(run_dirs[0], common.THIRD_PARTY_LOG)))
+        started[0] = True
+        while host["iteration"] < total_iters and not stop_signal():
             t_start = time.time()
             ts, metrics = iteration_fn(ts)
             metrics = jax.device_get(metrics)  # the one host round trip of an iteration
             dt = time.time() - t_start
+            iteration_s[0] = dt
             host["iteration"] += 1
             host["env_steps"] += steps_per_iter
             host["wall_time"] += dt
@@ -1136,34 +1186,23 @@ def train(args: Args, progress: bool = True) -> str:
             if it == 1 or it % args.eval_every == 0 or it == total_iters:
                 last_return = evaluate(ts)
             if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_save[0], args.checkpoint_every_s) \
-                    and it < total_iters:
+                    and it < total_iters and not stop_signal():
                 save(it)
             bar.update(steps_per_iter * args.num_seeds)
             bar.set_postfix(sps=f"{steps_per_iter * args.num_seeds / dt:.0f}", ups=f"{updates / dt:.1f}",
                             ep=host["episodes"][0], ret="-" if last_return is None else f"{last_return:.1f}")
         if host["iteration"] != start_iteration or not resuming:
             save(host["iteration"])
-    finally:
-        restore_logs()
-        stop_redrawing()
-        bar.close()
-        for w in writers:
-            w.close()
-        if args.track:
-            import wandb
-
-            wandb.finish()
+    if stop_signal():
+        raise common.Stopped(stop_signal(), host["iteration"], f"python rhpo_mjx.py --resume {run_dirs[0]}"
+                             + (f" (and each of {', '.join(run_dirs[1:])})" if len(run_dirs) > 1 else ""))
     return run_dirs[0]
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
-    import tyro
-
-    args = tyro.cli(Args, args=argv)
-    try:
-        run_dir = train(args)
-    except (ValueError, KeyError) as e:  # bad flags, unknown env/task, damaged/wrong bank or checkpoint
-        raise SystemExit(f"rhpo_mjx.py: error: {e}") from None
+    """The command line (`parse_args`): a run or its resume; bad input, a full disk or a stop
+    signal end it with one line (`common.run_command`)."""
+    run_dir = common.run_command("rhpo_mjx.py", lambda: train(parse_args(argv)))
     print(f"run directory: {run_dir}")
 
 

@@ -48,6 +48,7 @@ learner waits (collects only) until the replay holds `learning_starts` trajector
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -56,17 +57,9 @@ import os
 import sys
 import time
 import warnings
-from typing import Literal, NamedTuple, Optional
-
-import flax.linen as nn
-import jax
-import jax.numpy as jnp
-import numpy as np
-import optax
-import tyro
+from typing import Literal, NamedTuple, Optional, Sequence
 
 import common
-import envs
 
 
 # ===============================================================================================
@@ -90,7 +83,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """W&B entity (team)."""
     resume: Optional[str] = None
-    """Run directory to continue exactly; its config is used, except total_env_steps, checkpoint_every_s and track."""
+    """Run directory to continue exactly, with its own config; of the flags given, only --total-env-steps, --checkpoint-every(-s), --track and --wandb-* change it."""
     # -- environment and intentions --------------------------------------------------------------
     env: str = "jaco"
     """Env name for envs.make."""
@@ -185,6 +178,29 @@ class Args:
     """Iterations between checkpoints (full state incl. replay; 0: only at the end)."""
     checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
     """Also checkpoint once this many seconds have passed since the last one (0: by iterations only)."""
+
+
+# What --resume takes from the command line; every other flag keeps the run's value.
+RESUMABLE = ("total_env_steps", "checkpoint_every", "checkpoint_every_s", "track", "wandb_project_name", "wandb_entity")
+
+
+def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
+    """The Args of a command line (default sys.argv); with --resume RUN, RUN's config with the
+    RESUMABLE flags that were given (`common.parse_args`)."""
+    return common.parse_args(Args, argv, "sacx_mjx.py", RESUMABLE)
+
+
+if __name__ == "__main__" and {"-h", "--help"} & set(sys.argv[1:]):
+    parse_args()  # prints the help and exits before JAX and MJX load, which takes seconds
+
+# XLA's CPU fusion emitters blow up on kinematic chains (DESIGN.md): importing envs sets XLA's CPU
+# flag where this jaxlib knows it (envs/__init__), which must happen before JAX makes its backend.
+import envs  # noqa: E402
+import flax.linen as nn  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
 
 
 # ===============================================================================================
@@ -810,31 +826,47 @@ def seed_state(state, i: int, num_envs: int):
     return {**rest, "env": jax.tree.map(lambda x: x[i * num_envs:(i + 1) * num_envs], state["env"])}
 
 
-def args_from_config(config: dict) -> Args:
-    """The Args a checkpoint's meta["args"] records (JSON lists back to tuples)."""
-    return Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()})
+def ignored(args: Args) -> list[str]:
+    """One line for each flag given that this run does not read, and for a learning start that the
+    replay size caps."""
+    notes = common.ignored_flags(args, ("sacq_temperature", "sacq_epsilon") if args.schedule == "sacu" else (),
+                                 "--schedule sacu draws intentions uniformly")
+    notes += common.ignored_flags(args, ("samples_per_insert",) if args.learner_steps else (),
+                                  f"--learner-steps {args.learner_steps} sets the learner steps")
+    if args.learning_starts > args.replay_size:
+        notes.append(f"--learning-starts {args.learning_starts} exceeds --replay-size {args.replay_size}: the learner "
+                     "starts once the replay is full")
+    return notes
+
+
+def learns(args: Args, iteration: int) -> bool:
+    """Whether iteration `iteration` (from 0) runs the learner: once its collect leaves a batch and
+    `learning_starts` trajectories in the replay, or a full replay where that is fewer."""
+    replay_after = min((iteration + 1) * args.num_envs, args.replay_size)
+    return replay_after >= max(min(args.learning_starts, args.replay_size), args.batch_size)
 
 
 def train(args: Args) -> str:
-    """Runs (or resumes) an experiment; returns its (first seed's) run directory."""
-    from tensorboardX import SummaryWriter
+    """Runs (or resumes) an experiment; returns its (first seed's) run directory. A resume
+    (`args.resume`) takes every field from the run's config.json except the RESUMABLE ones, which
+    come from `args` (`parse_args` gives them the run's values unless a command line sets them).
+    SIGINT or SIGTERM stops the run after the iteration in flight, with a checkpoint, and raises
+    common.Stopped."""
     from tqdm import tqdm
 
-    if args.resume:
-        path = os.path.join(args.resume, "config.json")
-        if not os.path.exists(path):
-            raise ValueError(f"{args.resume} has no config.json: pass a run directory that sacx_mjx.py wrote")
-        common.latest_checkpoint(args.resume, "sacx_mjx.py")  # none (or the old format): say so before building
-        with open(path) as f:
-            saved = args_from_config(json.load(f))
-        args = dataclasses.replace(saved, total_env_steps=args.total_env_steps, checkpoint_every_s=args.checkpoint_every_s,
-                                   track=args.track, resume=args.resume)
+    if args.resume:  # every check a resume can fail, before anything is built: seconds, not a compile
+        args = common.resumed_args(args, "sacx_mjx.py", RESUMABLE)
+        step, _ = common.checkpoint_to_resume(args.resume, "sacx_mjx.py")
         run_dirs = [args.resume]
     else:
+        common.check_run_root(args.run_root)
         stamp = int(time.time())
         run_dirs = [os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{args.seed + i}__{stamp}")
                     for i in range(args.num_seeds)]
     validate_args(args)
+    if not args.resume:
+        for line in ignored(args):
+            print(f"sacx_mjx.py: {line}", file=sys.stderr)
     fns = build(graph_key(args))  # unknown env or task -> ValueError, before a run directory is made
     spec, k = fns["spec"], fns["learner_steps"]
     if not args.resume:  # only once the flags are known to be good
@@ -849,10 +881,12 @@ def train(args: Args) -> str:
     total_iters = math.ceil(args.total_env_steps / steps_per_iter)
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
     if args.resume:  # the template is shapes only: no second replay on the device
-        state, meta = common.restore_checkpoint(run_dirs[0], jax.eval_shape(fns["init_state"], keys), "sacx_mjx.py")
+        state, meta = common.restore_checkpoint(run_dirs[0], jax.eval_shape(fns["init_state"], keys), "sacx_mjx.py",
+                                                step)
         it, env_steps, episodes = meta["iteration"], meta["env_steps"], [meta["episodes"]]
         wall_offset, rows, eval_key = meta["wall_time"], [meta["eval_rows"]], jnp.asarray(meta["eval_key"], jnp.uint32)
         last_eval = meta["last_eval"]
+        common.write_run_config(run_dirs[0], args)  # with the flags this resume changed, for the next one
     else:
         # Committed to the device like a restored state, so that a resumed run hits the same compiled code.
         state = jax.device_put(fns["init_state"](keys), jax.devices()[0])
@@ -860,102 +894,105 @@ def train(args: Args) -> str:
         episodes, rows = [0] * args.num_seeds, [[] for _ in seed_args]
         eval_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 12345)
         for run_dir, a in zip(run_dirs, seed_args):
-            common.atomic_write_text(os.path.join(run_dir, "config.json"), json.dumps(dataclasses.asdict(a), indent=1))
+            common.write_run_config(run_dir, a)
+    start_iteration = it
 
-    if args.track:  # before the SummaryWriter, so that W&B patches it (CleanRL's order)
-        import wandb
+    cleanup = contextlib.ExitStack()  # undone in reverse order however the run ends
+    with cleanup:
+        if args.track:  # before the first SummaryWriter, so that W&B patches it (CleanRL's order)
+            cleanup.callback(common.start_wandb(args, run_dirs[0], dataclasses.asdict(args)))
+        writers = [common.summary_writer(d) for d in run_dirs]
+        cleanup.callback(lambda: [w.close() for w in writers])  # the writers of the moment (`checkpoint` replaces them)
+        if not args.resume:
+            together = f" (trained in one process with seeds {[a.seed for a in seed_args]})" if args.num_seeds > 1 else ""
+            for w, a in zip(writers, seed_args):
+                w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
+                    f"|{k_}|{v}|" for k_, v in dataclasses.asdict(a).items()) + together)
+        started, iteration_s = [False], [None]  # for the line a stop signal prints
+        stop_signal, undo_signals = common.stop_on_signals(
+            lambda name: common.stop_notice(name, started[0], iteration_s[0]))
+        cleanup.callback(undo_signals)
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, name=os.path.basename(run_dirs[0]), config=dataclasses.asdict(args), sync_tensorboard=True)
-    writers = [SummaryWriter(d) for d in run_dirs]
-    if not args.resume:
-        together = f" (trained in one process with seeds {[a.seed for a in seed_args]})" if args.num_seeds > 1 else ""
-        for w, a in zip(writers, seed_args):
-            w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
-                f"|{k_}|{v}|" for k_, v in dataclasses.asdict(a).items()) + together)
+        last_save = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
 
-    last_save = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
+        def checkpoint():
+            for i, (run_dir, a) in enumerate(zip(run_dirs, seed_args)):
+                writers[i] = common.flush_writer(writers[i])  # the curves reach at least as far as the checkpoint
+                common.save_checkpoint(
+                    run_dir,
+                    it,
+                    seed_state(state, i, args.num_envs),
+                    {
+                        "args": dataclasses.asdict(a),
+                        "iteration": it,
+                        "env_steps": env_steps,
+                        "episodes": episodes[i],
+                        "wall_time": wall_offset + time.time() - start,
+                        "eval_rows": rows[i],
+                        "eval_key": np.asarray(eval_key).tolist(),
+                        "last_eval": last_eval,
+                        "intentions": list(spec.intentions),
+                    },
+                )
+            last_save[0] = time.time()
 
-    def checkpoint():
-        for i, (run_dir, a) in enumerate(zip(run_dirs, seed_args)):
-            common.save_checkpoint(
-                run_dir,
-                it,
-                seed_state(state, i, args.num_envs),
-                {
-                    "args": dataclasses.asdict(a),
-                    "iteration": it,
-                    "env_steps": env_steps,
-                    "episodes": episodes[i],
-                    "wall_time": wall_offset + time.time() - start,
-                    "eval_rows": rows[i],
-                    "eval_key": np.asarray(eval_key).tolist(),
-                    "last_eval": last_eval,
-                    "intentions": list(spec.intentions),
-                },
-            )
-        last_save[0] = time.time()
+        for run_dir in run_dirs:
+            print(f"run {run_dir}: intentions {spec.intentions}", file=sys.stderr)
+        print(f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, K={k} learner steps per seed and "
+              f"iteration, {total_iters} iterations", file=sys.stderr)
+        start = time.time()
+        bar = tqdm(total=total_iters * steps_per_iter * args.num_seeds, initial=it * steps_per_iter * args.num_seeds,
+                   unit="step", dynamic_ncols=True)
+        cleanup.callback(bar.close)
+        learner_names = ("q/", "retrace", "rho/", "critic", "policy", "mpo/", "losses/")
+        cleanup.callback(common.keep_redrawing(bar))
+        cleanup.callback(common.quiet_third_party(os.path.join(run_dirs[0], common.THIRD_PARTY_LOG)))
+        started[0] = True
+        while it < total_iters and not stop_signal():
+            t0 = time.time()
+            do_learn = learns(args, it)
+            state, metrics = fns["iteration"](state, jnp.asarray(do_learn))
+            metrics = jax.device_get(metrics)
+            dt = time.time() - t0
+            iteration_s[0] = dt
+            it += 1
+            env_steps += steps_per_iter
+            # throughput of the whole process (all seeds), the number a user compares
+            sps, ups = steps_per_iter * args.num_seeds / dt, (k * args.num_seeds / dt if do_learn else 0.0)
+            for i, w in enumerate(writers):
+                episodes[i] += int(metrics["episodes"][i])
+                for name, value in metrics.items():
+                    if (not do_learn and name.startswith(learner_names)) or (name.startswith("train_return") and not metrics["episodes"][i]):
+                        continue  # nothing learned / no episode finished in this iteration
+                    w.add_scalar(f"train/{name}" if "/" not in name else name, float(value[i]), env_steps)
+                w.add_scalar("perf/env_steps_per_s", sps, env_steps)
+                w.add_scalar("perf/updates_per_s", ups, env_steps)
+            bar.update(steps_per_iter * args.num_seeds)
+            bar.set_postfix(sps=f"{sps:.0f}", ups=f"{ups:.1f}", ep=episodes[0])
 
-    for run_dir in run_dirs:
-        print(f"run {run_dir}: intentions {spec.intentions}", file=sys.stderr)
-    print(f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, K={k} learner steps per seed and "
-          f"iteration, {total_iters} iterations", file=sys.stderr)
-    start = time.time()
-    bar = tqdm(total=total_iters * steps_per_iter * args.num_seeds, initial=it * steps_per_iter * args.num_seeds,
-               unit="step", dynamic_ncols=True)
-    learner_names = ("q/", "retrace", "rho/", "critic", "policy", "mpo/", "losses/")
-    stop_redrawing = common.keep_redrawing(bar)
-    restore_logs = common.quiet_third_party(os.path.join(run_dirs[0], "third_party.log"))
-    while it < total_iters:
-        t0 = time.time()
-        replay_after = min((it + 1) * args.num_envs, args.replay_size)
-        do_learn = replay_after >= max(args.learning_starts, args.batch_size)
-        state, metrics = fns["iteration"](state, jnp.asarray(do_learn))
-        metrics = jax.device_get(metrics)
-        dt = time.time() - t0
-        it += 1
-        env_steps += steps_per_iter
-        # throughput of the whole process (all seeds), the number a user compares
-        sps, ups = steps_per_iter * args.num_seeds / dt, (k * args.num_seeds / dt if do_learn else 0.0)
-        for i, w in enumerate(writers):
-            episodes[i] += int(metrics["episodes"][i])
-            for name, value in metrics.items():
-                if (not do_learn and name.startswith(learner_names)) or (name.startswith("train_return") and not metrics["episodes"][i]):
-                    continue  # nothing learned / no episode finished in this iteration
-                w.add_scalar(f"train/{name}" if "/" not in name else name, float(value[i]), env_steps)
-            w.add_scalar("perf/env_steps_per_s", sps, env_steps)
-            w.add_scalar("perf/updates_per_s", ups, env_steps)
-        bar.update(steps_per_iter * args.num_seeds)
-        bar.set_postfix(sps=f"{sps:.0f}", ups=f"{ups:.1f}", ep=episodes[0])
-
-        if last_eval < 0 or env_steps - last_eval >= args.eval_every or it == total_iters:
-            eval_key, k_e = jax.random.split(eval_key)
-            res = common.evaluate_policies(fns["env"], fns["eval_policy"], state["learner"]["policy"], k_e,
-                                           args.eval_episodes)
-            common.log_learning_curves(run_dirs, writers, rows, res, args.task, spec.intentions, env_steps, episodes,
-                                       wall_offset + time.time() - start)
-            last_eval = env_steps
-        if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_save[0], args.checkpoint_every_s) \
-                or it == total_iters:
+            if last_eval < 0 or env_steps - last_eval >= args.eval_every or it == total_iters:
+                eval_key, k_e = jax.random.split(eval_key)
+                res = common.evaluate_policies(fns["env"], fns["eval_policy"], state["learner"]["policy"], k_e,
+                                               args.eval_episodes)
+                common.log_learning_curves(run_dirs, writers, rows, res, args.task, spec.intentions, env_steps, episodes,
+                                           wall_offset + time.time() - start)
+                last_eval = env_steps
+            if (common.checkpoint_due(it, args.checkpoint_every, time.time() - last_save[0], args.checkpoint_every_s)
+                    or it == total_iters) and not stop_signal():
+                checkpoint()
+        if stop_signal() and (it != start_iteration or not args.resume):
             checkpoint()
-    restore_logs()
-    stop_redrawing()
-    bar.close()
-    for w in writers:
-        w.close()
-    if args.track:
-        import wandb
-
-        wandb.finish()
+    if stop_signal():
+        raise common.Stopped(stop_signal(), it, f"python sacx_mjx.py --resume {run_dirs[0]}"
+                             + (f" (and each of {', '.join(run_dirs[1:])})" if len(run_dirs) > 1 else ""))
     return run_dirs[0]
 
 
-def main(argv=None) -> None:
-    args = tyro.cli(Args, args=argv)
+def main(argv: Optional[Sequence[str]] = None) -> None:
+    """The command line (`parse_args`): a run or its resume; bad input, a full disk or a stop
+    signal end it with one line (`common.run_command`)."""
     warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
-    try:
-        run_dir = train(args)
-    except (ValueError, FileNotFoundError) as e:  # bad flags, unknown env/task, damaged checkpoint
-        raise SystemExit(f"sacx_mjx.py: error: {e}") from None
+    run_dir = common.run_command("sacx_mjx.py", lambda: train(parse_args(argv)))
     print(f"run directory: {run_dir}")
 
 

@@ -21,24 +21,15 @@ videos are common.py's. Choices the paper leaves open: README.md, "Choices and d
 
 from __future__ import annotations
 
-import os
-
-# XLA's CPU fusion emitters blow up on kinematic chains (DESIGN.md); harmless elsewhere. Only a
-# default, and only effective if jax has not been imported yet.
-import envs  # noqa: E402,F401  (sets XLA's CPU flag where this jaxlib knows it; see envs/__init__)
-
+import contextlib
 import dataclasses
 import functools
 import json
 import math
+import os
+import sys
 import time
 from typing import Any, Callable, NamedTuple, Optional, Sequence
-
-import flax.linen as nn
-import jax
-import jax.numpy as jnp
-import numpy as np
-import optax
 
 import common
 from common import export_bank, load_bank  # noqa: F401  (the bank's readers, as the docs name them)
@@ -68,7 +59,7 @@ class Args:
     run_root: str = "runs"
     """Folder that holds run directories `{env}__{exp_name}__{seed}__{time}`."""
     resume: Optional[str] = None
-    """Run directory to continue exactly; its config is used, overridden only by RUN_LENGTH_FLAGS and EVAL_FLAGS."""
+    """Run directory to continue exactly, with its own config; of the flags given, only --total-episodes, --max-iterations, --stop-after-s, --checkpoint-every(-s), --track, --wandb-* and the evaluation and video flags change it."""
 
     # -- run length --
     total_episodes: int = 100_000
@@ -198,6 +189,35 @@ RUN_LENGTH_FLAGS = ("total_episodes", "max_iterations", "stop_after_s", "checkpo
 # Flags that change what is evaluated or filmed, never the training computation.
 EVAL_FLAGS = ("evaluate", "evaluate_at_end", "eval_rollouts", "eval_snapshot_chunk", "eval_every_snapshots",
               "capture_video", "video_at_episodes", "video_best_on", "behaviour_novelty_threshold")
+# What --resume takes from the command line; every other flag keeps the run's value.
+RESUMABLE = RUN_LENGTH_FLAGS + EVAL_FLAGS + ("wandb_project_name", "wandb_entity")
+
+
+def upgrade_config(config: dict) -> dict:
+    """A saved config (config.json or a bank's) with the fields that runs of older versions lack."""
+    config = {"num_devices": 1, **config}  # runs from before --num-devices were single-device
+    if "env_config" not in config and config.get("env") == "jaco":  # runs from before the reach bounds
+        config["env_config"] = ["wide_observation_bounds=true"]
+    return config
+
+
+def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
+    """The Args of a command line (default sys.argv); with --resume RUN, RUN's config with the
+    RESUMABLE flags that were given (`common.parse_args`)."""
+    return common.parse_args(Args, argv, "selmo_mjx.py", RESUMABLE, upgrade_config)
+
+
+if __name__ == "__main__" and {"-h", "--help"} & set(sys.argv[1:]):
+    parse_args()  # prints the help and exits before JAX and MJX load, which takes seconds
+
+# XLA's CPU fusion emitters blow up on kinematic chains (DESIGN.md): importing envs sets XLA's CPU
+# flag where this jaxlib knows it (envs/__init__), which must happen before JAX makes its backend.
+import envs  # noqa: E402
+import flax.linen as nn  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
 
 
 # =============================================================================================
@@ -1096,24 +1116,10 @@ def get_learner(args: Args):
     return _LEARNERS[key]
 
 
-def args_from_config(config: dict) -> Args:
-    """The Args of a saved run config (config.json or a bank's), ignoring unknown keys."""
-    known = {f.name for f in dataclasses.fields(Args)}
-    config = {"num_devices": 1, **config}  # runs from before --num-devices were single-device
-    if "env_config" not in config and config.get("env") == "jaco":  # runs from before the reach bounds
-        config["env_config"] = ["wide_observation_bounds=true"]
-    return Args(**{k: v for k, v in config.items() if k in known})
-
-
-def _resume_args(cli: Args) -> Args:
-    path = os.path.join(cli.resume, "config.json")
-    if not os.path.exists(path):
-        raise common.CheckpointError(f"{cli.resume} has no config.json: pass a run directory that selmo_mjx.py wrote")
-    with open(path) as f:
-        args = args_from_config(json.load(f))
-    default = Args()
-    changes = {k: getattr(cli, k) for k in RUN_LENGTH_FLAGS + EVAL_FLAGS if getattr(cli, k) != getattr(default, k)}
-    return dataclasses.replace(args, resume=cli.resume, **changes)
+def args_from_config(config: dict, where: str) -> Args:
+    """The Args of a saved run config (config.json or a bank's, read from `where`): one-line
+    ValueErrors for a key Args lacks or a value of the wrong type (`common.config_args`)."""
+    return common.config_args(Args, upgrade_config(config), where, "selmo_mjx.py")
 
 
 @functools.lru_cache(maxsize=None)
@@ -1139,7 +1145,8 @@ def evaluate_snapshots(env, obs_bounds, params, key, num_rollouts: int, snapshot
 def evaluate_run(run_dir: str, args: Args) -> dict:
     """Evaluate a run's whole bank: writes timeline.csv/png, behaviour.csv, behaviour_map.png (and videos) into run_dir."""
     bank = load_bank(os.path.join(run_dir, "bank"))
-    saved = dataclasses.replace(args_from_config(bank.config), num_devices=0)  # evaluation runs on one device
+    saved = dataclasses.replace(args_from_config(bank.config, os.path.join(run_dir, "bank")),
+                                num_devices=0)  # evaluation runs on one device
     env, _ = get_learner(saved)  # the training run's env object: its compiled evaluator is reused
     policy_fn = mean_policy_fn(bank.obs_bounds)
     results = common.evaluate_bank(run_dir, env, bank, policy_fn, jax.random.PRNGKey(saved.seed), args.eval_rollouts,
@@ -1151,14 +1158,20 @@ def evaluate_run(run_dir: str, args: Args) -> dict:
 
 
 def train(args: Args, progress: bool = True) -> str:
-    """Run (or resume) a SelMo experiment; returns the run directory."""
-    from tensorboardX import SummaryWriter
+    """Run (or resume) a SelMo experiment; returns the run directory. A resume (`args.resume`)
+    takes every field from the run's config.json except the RESUMABLE ones, which come from `args`
+    (`parse_args` gives them the run's values unless a command line sets them). SIGINT or SIGTERM
+    stops the run after the iteration in flight, with a checkpoint, and raises common.Stopped."""
     from tqdm import tqdm
 
     resuming = args.resume is not None
-    if resuming:
-        args = _resume_args(args)
+    if resuming:  # every check a resume can fail, before anything is built: seconds, not a compile
         run_dir = args.resume
+        args = common.resumed_args(args, "selmo_mjx.py", RESUMABLE, upgrade_config)
+        step, meta = common.checkpoint_to_resume(run_dir, "selmo_mjx.py")
+        common.bank_check(os.path.join(run_dir, "bank"), meta["bank_count"])
+    else:
+        common.check_run_root(args.run_root)
     validate_args(args)
     # The resolved device count goes into config.json: the replay shards fix it for resumes.
     args = dataclasses.replace(args, num_devices=resolve_num_devices(args))
@@ -1168,8 +1181,7 @@ def train(args: Args, progress: bool = True) -> str:
         if os.path.exists(run_dir):
             raise ValueError(f"run directory {run_dir} exists; wait a second or change --exp-name")
         os.makedirs(run_dir)
-        config = dataclasses.asdict(args)
-        common.atomic_write_bytes(os.path.join(run_dir, "config.json"), json.dumps(config, indent=2).encode())
+        common.write_run_config(run_dir, args)
     config = {k: v for k, v in dataclasses.asdict(args).items() if k != "resume"}
     bank_path = os.path.join(run_dir, "bank")
     k_model, k_policy = learner_steps(args)
@@ -1178,67 +1190,82 @@ def train(args: Args, progress: bool = True) -> str:
     ts = jax.device_put(learner.init(jax.random.PRNGKey(args.seed)), learner.sharding)
     host = dict(iteration=0, episodes=0, env_steps=0, wall_time=0.0, bank_count=0, last_snapshot_episodes=-1)
     if resuming:
-        ts, host = common.restore_checkpoint(run_dir, ts, "selmo_mjx.py")
+        ts, host = common.restore_checkpoint(run_dir, ts, "selmo_mjx.py", step)
         common.bank_truncate(bank_path, host["bank_count"])  # drop snapshots taken after that checkpoint
+        common.write_run_config(run_dir, args)  # with the flags this resume changed, for the next one
     else:
         common.bank_create(bank_path, args.env, env.observation_bounds, config, common.code_version(__file__))
 
-    if args.track:
-        import wandb
+    cleanup = contextlib.ExitStack()  # undone in reverse order however the run ends
+    with cleanup:
+        if args.track:
+            cleanup.callback(common.start_wandb(args, run_dir, config))
+        writer = common.summary_writer(run_dir)
+        cleanup.callback(lambda: writer.close())  # the writer of the moment (`checkpoint` replaces it)
+        if not resuming:
+            writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in config.items()))
+        # What an iteration takes, for eta_max and the line a stop signal prints: on a CPU the estimate
+        # until an iteration that ran the learner reports (a small run's first ones wait for data).
+        estimate = (common.cpu_iteration_s(args.env, args.num_envs, args.traj_len, k_model + k_policy, args.batch_size)
+                    if jax.default_backend() == "cpu" else None)
+        started, iteration_s = [False], [estimate]
+        stop_signal, undo_signals = common.stop_on_signals(
+            lambda name: common.stop_notice(name, started[0], iteration_s[0]))
+        cleanup.callback(undo_signals)
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=config,
-                   name=os.path.basename(run_dir), save_code=True, resume="allow")
-    writer = SummaryWriter(run_dir)
-    if not resuming:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in config.items()))
+        if progress:  # compiling takes ~1 min on a GPU and several on a CPU: say so before the wait
+            print(f"run directory: {run_dir}\ncompiling one iteration ({args.num_envs} actors x {args.traj_len} steps, "
+                  f"{k_model} model + {k_policy} policy steps) on {jax.devices()[0].device_kind} ...", flush=True)
+            if jax.default_backend() == "cpu":  # an iteration is minutes here: say how many before the first
+                print(cpu_expectation(args, env.episode_length, k_model, k_policy, host["iteration"], host["episodes"]),
+                      flush=True)
+        t0 = time.time()
+        iteration_fn = learner.iteration.lower(ts).compile()  # compile once, outside the timed loop
+        writer.add_scalar("perf/compile_s", time.time() - t0, host["iteration"])
+        if progress:
+            print(f"compiled in {time.time() - t0:.0f} s", flush=True)
 
-    if progress:  # compiling takes ~1 min on a GPU and several on a CPU: say so before the wait
-        print(f"run directory: {run_dir}\ncompiling one iteration ({args.num_envs} actors x {args.traj_len} steps, "
-              f"{k_model} model + {k_policy} policy steps) on {jax.devices()[0].device_kind} ...", flush=True)
-        if jax.default_backend() == "cpu":  # an iteration is minutes here: say how many before the first
-            print(cpu_expectation(args, env.episode_length, k_model, k_policy), flush=True)
-    t0 = time.time()
-    iteration_fn = learner.iteration.lower(ts).compile()  # compile once, outside the timed loop
-    writer.add_scalar("perf/compile_s", time.time() - t0, host["iteration"])
-    if progress:
-        print(f"compiled in {time.time() - t0:.0f} s", flush=True)
+        def snapshot(ts):
+            params = jax.tree.map(lambda x: np.asarray(x)[None], jax.device_get(ts.policy_params))
+            host["bank_count"] = common.bank_append(bank_path, params, [host["episodes"]], [host["wall_time"]])
+            host["last_snapshot_episodes"] = host["episodes"]
+            if args.eval_every_snapshots and (host["bank_count"] - 1) % args.eval_every_snapshots == 0:
+                # One snapshot per job (chunk 1): one compiled evaluator for the whole run.
+                res = evaluate_snapshots(env, env.observation_bounds, params, jax.random.PRNGKey(args.seed),
+                                         args.eval_rollouts, snapshot_chunk=1)
+                for t in env.task_names:
+                    writer.add_scalar(f"timeline/{t}_return", float(res[f"{t}_mean"][0]), host["episodes"])
+                writer.add_scalar("timeline/episode_length", float(res["length_mean"][0]), host["episodes"])
 
-    def snapshot(ts):
-        params = jax.tree.map(lambda x: np.asarray(x)[None], jax.device_get(ts.policy_params))
-        host["bank_count"] = common.bank_append(bank_path, params, [host["episodes"]], [host["wall_time"]])
-        host["last_snapshot_episodes"] = host["episodes"]
-        if args.eval_every_snapshots and (host["bank_count"] - 1) % args.eval_every_snapshots == 0:
-            # One snapshot per job (chunk 1): one compiled evaluator for the whole run.
-            res = evaluate_snapshots(env, env.observation_bounds, params, jax.random.PRNGKey(args.seed),
-                                     args.eval_rollouts, snapshot_chunk=1)
-            for t in env.task_names:
-                writer.add_scalar(f"timeline/{t}_return", float(res[f"{t}_mean"][0]), host["episodes"])
-            writer.add_scalar("timeline/episode_length", float(res["length_mean"][0]), host["episodes"])
+        last_checkpoint = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
 
-    last_checkpoint = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
+        def checkpoint(ts):
+            nonlocal writer
+            writer = common.flush_writer(writer)  # the curves reach at least as far as the checkpoint
+            common.save_checkpoint(run_dir, host["iteration"], ts, host)
+            last_checkpoint[0] = time.time()
 
-    def checkpoint(ts):
-        common.save_checkpoint(run_dir, host["iteration"], ts, host)
-        last_checkpoint[0] = time.time()
+        # The bar shows at once what runs until the first iteration reports (minutes on a CPU).
+        bar = tqdm(total=args.total_episodes, initial=min(host["episodes"], args.total_episodes), unit="ep",
+                   disable=not progress, dynamic_ncols=True)
+        cleanup.callback(bar.close)
+        if host["last_snapshot_episodes"] < 0:
+            bar.set_postfix_str("evaluating the initial policy" if args.eval_every_snapshots else "saving the initial policy")
+            snapshot(ts)  # the initial policy: episode 0 of every emergence timeline
 
-    # The bar shows at once what runs until the first iteration reports (minutes on a CPU).
-    bar = tqdm(total=args.total_episodes, initial=min(host["episodes"], args.total_episodes), unit="ep",
-               disable=not progress, dynamic_ncols=True)
-    if host["last_snapshot_episodes"] < 0:
-        bar.set_postfix_str("evaluating the initial policy" if args.eval_every_snapshots else "saving the initial policy")
-        snapshot(ts)  # the initial policy: episode 0 of every emergence timeline
+        t_invocation = time.time()
 
-    t_invocation = time.time()
+        def done():
+            return (host["episodes"] >= args.total_episodes or 0 < args.max_iterations <= host["iteration"]
+                    or 0 < args.stop_after_s <= time.time() - t_invocation or bool(stop_signal()))
 
-    def done():
-        return (host["episodes"] >= args.total_episodes or 0 < args.max_iterations <= host["iteration"]
-                or 0 < args.stop_after_s <= time.time() - t_invocation)
-
-    start_iteration, wall_time_before = host["iteration"], host["wall_time"]
-    bar.set_postfix_str(f"iteration {host['iteration'] + 1} running")
-    stop_redrawing = common.keep_redrawing(bar) if progress else (lambda: None)
-    restore_logs = common.quiet_third_party(os.path.join(run_dir, "third_party.log"))
-    try:
+        start_iteration = host["iteration"]
+        learning = [0.0, 0]  # seconds and count of this invocation's iterations that ran the learner
+        bar.set_postfix_str(f"iteration {host['iteration'] + 1} running")
+        if progress:
+            cleanup.callback(common.keep_redrawing(bar))
+        cleanup.callback(common.quiet_third_party(os.path.join(run_dir, common.THIRD_PARTY_LOG)))
+        started[0] = True
         while not done():
             t_start = time.time()
             ts, metrics = iteration_fn(ts)
@@ -1267,26 +1294,21 @@ def train(args: Args, progress: bool = True) -> str:
                                      args.checkpoint_every_s) and not done():
                 checkpoint(ts)
             bar.update(min(host["episodes"], args.total_episodes) - bar.n)
+            if float(metrics["perf/model_updates"]):
+                learning = [learning[0] + dt, learning[1] + 1]
+            iteration_s[0] = learning[0] / learning[1] if learning[1] else estimate or dt
             # tqdm's ETA assumes this iteration's episode count, far too many while OP3 still falls;
-            # the bound assumes full-length episodes from now on (exact for JACO, which never falls).
+            # the bound assumes full-length episodes from now on.
             iterations_left = math.ceil(max(args.total_episodes - host["episodes"], 0) * env.episode_length
                                         / (args.num_envs * args.traj_len))
-            seconds_per_iteration = (host["wall_time"] - wall_time_before) / (it - start_iteration)
             bar.set_postfix(it=it, ep_len=f"{float(metrics['charts/episode_length']):.0f}",
                             r_cur=f"{float(metrics['curiosity/reward_mean']):.3f}", sps=f"{sps:.0f}",
                             ups=f"{model_ups:.0f}+{policy_ups:.0f}",
-                            eta_max=tqdm.format_interval(iterations_left * seconds_per_iteration))
+                            eta_max=tqdm.format_interval(iterations_left * iteration_s[0]))
         if host["iteration"] != start_iteration or not resuming:
             checkpoint(ts)
-    finally:
-        restore_logs()
-        stop_redrawing()
-        bar.close()
-        writer.close()
-        if args.track:
-            import wandb
-
-            wandb.finish()
+    if stop_signal():
+        raise common.Stopped(stop_signal(), host["iteration"], f"python selmo_mjx.py --resume {run_dir}")
     finished = host["episodes"] >= args.total_episodes or 0 < args.max_iterations <= host["iteration"]
     if args.evaluate_at_end and finished:  # a --stop-after-s chunk of a longer run is not the end
         evaluate_run(run_dir, args)
@@ -1298,10 +1320,14 @@ QUICK_LOOK = dict(num_envs=64, total_episodes=2000, model_replay_size=4096, poli
 QUICK_LOOK_ENVS = {"jaco": 32}
 
 
-def cpu_expectation(args: Args, episode_length: int, k_model: int, k_policy: int) -> str:
-    """Two lines, printed before compiling on a CPU: what an iteration and the run will take
-    (`common.cpu_iteration_s`), and the flags of a quick look."""
-    iterations = math.ceil(args.total_episodes * episode_length / (args.num_envs * args.traj_len))
+def cpu_expectation(args: Args, episode_length: int, k_model: int, k_policy: int, iterations_done: int = 0,
+                    episodes_done: int = 0) -> str:
+    """Two lines, printed before compiling on a CPU: what an iteration and the rest of the run
+    (to --total-episodes or --max-iterations) will take (`common.cpu_iteration_s`), and the
+    flags of a quick look."""
+    iterations = math.ceil(max(args.total_episodes - episodes_done, 0) * episode_length / (args.num_envs * args.traj_len))
+    if args.max_iterations:
+        iterations = min(iterations, max(args.max_iterations - iterations_done, 0))
     quick = {**QUICK_LOOK, "num_envs": QUICK_LOOK_ENVS.get(args.env, QUICK_LOOK["num_envs"])}
     q = Args(env=args.env, **quick)
     hang = ("; JACO above 32 envs has hung on 2 cores (README, Known problem)"
@@ -1313,25 +1339,30 @@ def cpu_expectation(args: Args, episode_length: int, k_model: int, k_policy: int
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
-    import tyro
+    """The command line (`parse_args`): a run, its resume, or --evaluate; bad input, a full disk
+    or a stop signal end it with one line (`common.run_command`)."""
 
-    args = tyro.cli(Args, args=argv)
-    if args.capture_video and "MUJOCO_GL" not in os.environ:
-        os.environ["MUJOCO_GL"] = "egl"  # headless rendering; must precede the first mujoco import
-    try:
+    def run() -> Optional[str]:
+        args = parse_args(argv)
+        if args.capture_video and "MUJOCO_GL" not in os.environ:
+            os.environ["MUJOCO_GL"] = "egl"  # headless rendering
         if args.capture_video:
             common.require_video_writer()
             common.require_offscreen_gl()
         if args.track:
             common.require_wandb()
-        if args.evaluate is not None:
-            validate_args(args)
-            evaluate_run(args.evaluate, args)
-            return
-        run_dir = train(args)
-    except (ValueError, KeyError) as e:  # bad flags, unknown env, damaged checkpoint/bank
-        raise SystemExit(f"selmo_mjx.py: error: {e}") from None
-    print(f"run directory: {run_dir}")
+        if args.evaluate is None:
+            return train(args)
+        unused = [f.name for f in dataclasses.fields(Args) if f.name not in EVAL_FLAGS]
+        for line in common.ignored_flags(args, unused, "--evaluate evaluates the bank with the run's own config"):
+            print(f"selmo_mjx.py: {line}", file=sys.stderr)
+        validate_args(args)
+        evaluate_run(args.evaluate, args)
+        return None
+
+    run_dir = common.run_command("selmo_mjx.py", run)
+    if run_dir is not None:
+        print(f"run directory: {run_dir}")
 
 
 if __name__ == "__main__":

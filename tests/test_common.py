@@ -496,3 +496,159 @@ def test_importing_the_scripts_prints_nothing():
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout == "" and "warp" not in r.stderr, (r.stdout, r.stderr[-2000:])
+
+
+# -- run configs, resume flags, run folders ------------------------------------------------------
+def test_run_config_is_checked_and_each_refusal_names_its_file(tmp_path):
+    import sacx_mjx
+
+    run = tmp_path / "run"
+    run.mkdir()
+    common.write_run_config(str(run), sacx_mjx.Args(aux=("reach_red",), checkpoint_every_s=60, resume="elsewhere"))
+    args = common.read_run_config(str(run), sacx_mjx.Args, "sacx_mjx.py")  # JSON lists back to tuples, no resume
+    assert args == sacx_mjx.Args(aux=("reach_red",), checkpoint_every_s=60.0)
+    path = run / "config.json"
+    config = json.loads(path.read_text())
+    for text, message in [
+            ("[]", f"{path} is damaged (a JSON list, not the run's flags); restore it from a copy"),
+            (json.dumps(config)[:50], f"{path} is damaged (JSONDecodeError: "),
+            (json.dumps({**config, "num_envs": "four"}), f"{path} is damaged: num_envs is 'four', not of type int; correct it"),
+            (json.dumps({**config, "aux": [1]}), f"{path} is damaged: aux is [1], not of type tuple[str, ...]"),
+            (json.dumps({**config, "schedule": "sacz"}), f"{path} is damaged: schedule is 'sacz', not of type Literal"),
+            (json.dumps({**config, "episode_length": True}), f"{path} is damaged: episode_length is True, not of type int"),
+            (json.dumps({**config, "env_config": [], "eta_r": 1}), f"{path} was not written by sacx_mjx.py: it sets "
+                                                                   "env_config, eta_r, which sacx_mjx.py does not know")]:
+        path.write_text(text)
+        with pytest.raises(ValueError) as e:
+            common.read_run_config(str(run), sacx_mjx.Args, "sacx_mjx.py")
+        assert str(e.value).startswith(message) and "\n" not in str(e.value), str(e.value)
+    with pytest.raises(ValueError, match=f"^{tmp_path} has no config.json: pass a run directory that sacx_mjx.py wrote"):
+        common.read_run_config(str(tmp_path), sacx_mjx.Args, "sacx_mjx.py")
+
+
+def test_a_run_root_that_cannot_hold_runs_is_one_line_from_every_script(tmp_path):
+    import rhpo_mjx
+    import sacx_mjx
+    import selmo_mjx
+
+    for main, argv in [(selmo_mjx.main, []), (rhpo_mjx.main, ["--phase", "none"]), (sacx_mjx.main, [])]:
+        with pytest.raises(SystemExit) as e:
+            main(["--run-root", "/dev/null/runs", *argv])
+        assert str(e.value).endswith("error: --run-root /dev/null/runs cannot hold run directories: /dev/null is not a "
+                                     "folder; pass a folder (one that does not exist yet is made)"), str(e.value)
+    common.check_run_root(str(tmp_path / "not" / "yet"))  # made when the run starts
+    assert os.listdir(tmp_path) == []
+
+
+def test_run_command_ends_each_failure_in_one_line():
+    import errno
+
+    def fails(e):
+        def run():
+            raise e
+        return run
+
+    for e, code in [
+            (ValueError("--num-envs must be positive"), "x.py: error: --num-envs must be positive"),
+            (OSError(errno.ENOSPC, "No space left on device", "runs/r/bank/chunk_1"),
+             "x.py: error: No space left on device (runs/r/bank/chunk_1): free space on that disk; a run continues "
+             "from its last checkpoint with --resume RUN (the checkpoints written so far are intact)"),
+            (common.Stopped(15, 7, "python x.py --resume runs/r"), 143)]:
+        with pytest.raises(SystemExit) as exit_:
+            common.run_command("x.py", fails(e))
+        assert exit_.value.code == code
+    assert str(common.Stopped(2, 7, "python x.py --resume runs/r")) == (
+        "stopped by SIGINT at iteration 7, with its checkpoint; continue with: python x.py --resume runs/r")
+    assert common.run_command("x.py", lambda: "runs/r") == "runs/r"
+
+
+def test_a_full_disk_refuses_the_checkpoint_before_orbax_writes(tmp_path, monkeypatch):
+    import errno
+    import shutil
+    import types
+
+    state = {"a": jnp.arange(1000.0)}
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: types.SimpleNamespace(total=8000, used=6000, free=2000))
+    with pytest.raises(OSError) as e:
+        common.save_checkpoint(str(tmp_path / "run"), 3, state, {})
+    assert e.value.errno == errno.ENOSPC and e.value.filename == str(tmp_path / "run" / "checkpoints" / "3")
+    assert e.value.strerror == "No space left on device for a checkpoint of 3.9 KB (2.0 KB free)"
+    assert os.listdir(tmp_path / "run") == []
+
+
+def test_flush_writer_puts_everything_on_disk_and_writers_never_share_a_file(tmp_path):
+    writer = common.summary_writer(str(tmp_path))
+    for step in range(1, 40):
+        writer.add_scalar("x", float(step), step)
+    writer = common.flush_writer(writer)  # what a kill now would leave on disk:
+    assert common.read_scalars(tmp_path)["x"]["steps"] == list(range(1, 40))
+    writer.add_scalar("x", 40.0, 40)
+    other = common.summary_writer(str(tmp_path))  # a resume in the same second
+    other.add_scalar("x", 41.0, 41)
+    writer.close()
+    other.close()
+    assert len(os.listdir(tmp_path)) == 3 and common.read_scalars(tmp_path)["x"]["steps"] == list(range(1, 42))
+    # a kill can cut the last record of an event file short; it is skipped, as TensorBoard does
+    last = max((tmp_path / f for f in os.listdir(tmp_path)), key=os.path.getmtime)
+    os.truncate(last, os.path.getsize(last) - 3)
+    assert common.read_scalars(tmp_path)["x"]["steps"][-1] in (40, 41)
+
+
+def test_start_wandb_resumes_the_same_wandb_run(monkeypatch):
+    import sys
+    import types
+
+    calls = []
+    fake = types.SimpleNamespace(init=lambda **kw: calls.append(kw), finish=lambda: calls.append("finish"))
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    args = types.SimpleNamespace(wandb_project_name="p", wandb_entity=None)
+    common.start_wandb(args, "runs/op3__selmo__1__17/", {"seed": 1})()
+    assert calls[0]["id"] == calls[0]["name"] == "op3__selmo__1__17" and calls[0]["resume"] == "allow"
+    assert calls[0]["sync_tensorboard"] and calls[1] == "finish"
+
+
+def test_stop_on_signals_says_so_at_once_and_a_second_ctrl_c_exits_now():
+    """In a child process: the first SIGINT prints its line and only asks the run to stop; the
+    second one ends the process at once with exit status 130."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = ("import sys, time, common\n"
+            "received, undo = common.stop_on_signals(lambda name: f'{name}: stopping')\n"
+            "print('ready', flush=True)\n"
+            "while not received(): time.sleep(0.01)\n"
+            "print('asked', received(), flush=True)\n"
+            "time.sleep(60)\n")
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    child = subprocess.Popen([sys.executable, "-c", code], cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
+    assert child.stdout.readline() == "ready\n"
+    child.send_signal(signal.SIGINT)
+    assert child.stdout.readline() == f"asked {int(signal.SIGINT)}\n"
+    t0 = time.time()
+    child.send_signal(signal.SIGINT)
+    assert child.wait(timeout=30) == 130 and time.time() - t0 < 10
+    assert child.stderr.read().splitlines() == ["SIGINT: stopping", "SIGINT again: exiting now, without a checkpoint"]
+
+    received, undo = common.stop_on_signals(lambda name: f"{name}: stopping")  # in this process
+    before = signal.getsignal(signal.SIGTERM)
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(0.2)
+    undo()
+    assert received() == signal.SIGTERM and signal.getsignal(signal.SIGTERM) is not before
+
+
+def test_help_answers_before_jax_loads():
+    import subprocess
+    import sys
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for script in ("selmo_mjx.py", "rhpo_mjx.py", "sacx_mjx.py"):
+        code = (f"import runpy, sys\nsys.argv = [{script!r}, '--help']\n"
+                f"try:\n    runpy.run_path({script!r}, run_name='__main__')\nexcept SystemExit as e:\n"
+                f"    print('exit', e.code, 'jax' in sys.modules, file=sys.stderr)\n")
+        r = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, timeout=120)
+        assert r.stderr.strip().splitlines()[-1] == "exit 0 False", (script, r.stderr[-2000:])
+        assert "--resume" in r.stdout and "--total-" in r.stdout

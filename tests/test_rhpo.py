@@ -5,6 +5,9 @@ import dataclasses
 import json
 import math
 import os
+import shutil
+import signal
+import time
 
 import jax
 import jax.numpy as jnp
@@ -283,7 +286,7 @@ def _tiny(tmp_path, bank, **kw):
 
 def _final_state(run_dir):
     """The latest checkpoint of one seed's run directory, without the leading seed axis (of size 1)."""
-    args = rh._resume_args(rh.Args(resume=run_dir))  # the config a resume of it would run
+    args = common.read_run_config(run_dir, rh.Args, "rhpo_mjx.py")  # the config a resume of it runs
     env = rh.make_env(args)
     skills = rh.load_skills(args, OBS, ACT)
     fns = rh.build(args, rh.make_spec(args, env, skills))
@@ -343,14 +346,24 @@ def test_smoke_run_writes_learning_curve(full_run):
     assert os.path.exists(os.path.join(seed2_dir, "learning_curve.csv"))
 
 
-def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full_run, tmp_path, bank):
+@pytest.fixture(scope="module")
+def alone(tmp_path_factory, bank):
+    """Seed 1 alone, 4 iterations."""
+    return rh.train(_tiny(tmp_path_factory.mktemp("alone"), bank, exp_name="alone"), progress=False)
+
+
+def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full_run, alone, tmp_path, bank, capsys):
     """Seed 1 alone, stopped halfway and resumed, ends exactly where seed 1 alone uninterrupted
     ends; seed 1 of the two-seed process collected the same data and counts (see assert_same_seed)."""
     args, pair_dir = full_run
-    alone = rh.train(_tiny(tmp_path, bank, exp_name="alone"), progress=False)
     first = rh.train(_tiny(tmp_path, bank, exp_name="part", total_env_steps=16), progress=False)
-    resumed = rh.train(rh.Args(resume=first, total_env_steps=32), progress=False)
+    assert rh.parse_args(["--resume", first]).total_env_steps == 16  # not given: the run's own
+    assert rh.parse_args(["--resume", first, "--checkpoint-every", "25"]).checkpoint_every == 25  # given, at its default
+    resumed = rh.train(rh.parse_args(["--resume", first, "--total-env-steps", "32"]), progress=False)
     assert resumed == first
+    capsys.readouterr()
+    rh.train(rh.parse_args(["--resume", first]), progress=False)  # --total-env-steps 32 held: nothing to do
+    assert capsys.readouterr().err.splitlines()[-1] == "1 seed(s) x 2 envs x T=4, 2 learner steps per seed and iteration, 4 iterations"
     (a, host_a), _ = _final_state(alone)
     (b, host_b), _ = _final_state(resumed)
     (c, host_c), _ = _final_state(pair_dir)
@@ -361,6 +374,70 @@ def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full
     strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]  # noqa: E731
     assert strip(host_a["rows"]) == strip(host_b["rows"])
     assert [r["episodes"] for r in host_c["rows"]] == [r["episodes"] for r in host_a["rows"]]
+
+
+def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(alone, tmp_path, bank, monkeypatch,
+                                                                                capsys):
+    """SIGINT in iteration 3: the run finishes it, checkpoints, says so in one line and exits with
+    130; resumed it ends bit-exactly where `alone` does. A copy taken right after the checkpoint of
+    iteration 2 (what a kill -9 there leaves), resumed, has curves without a hole."""
+    killed = str(tmp_path / "killed")
+    save, due = common.save_checkpoint, common.checkpoint_due
+
+    def save_then_copy(run_dir, step, state, meta):
+        save(run_dir, step, state, meta)
+        if step == 2:
+            shutil.copytree(run_dir, killed)
+
+    def due_then_signal(iteration, *rest):
+        if iteration == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.5)  # for the thread that watches for signals
+        return due(iteration, *rest)
+
+    monkeypatch.setattr(common, "save_checkpoint", save_then_copy)
+    monkeypatch.setattr(common, "checkpoint_due", due_then_signal)
+    argv = [w for k, v in dataclasses.asdict(_tiny(tmp_path, bank, exp_name="sig")).items()
+            if v != getattr(rh.Args(), k) for w in common.flag_text(k, v).split()]
+    with pytest.raises(SystemExit) as e:
+        rh.main(argv)
+    monkeypatch.undo()
+    (run,) = [os.path.join(tmp_path, d) for d in os.listdir(tmp_path) if d.startswith("jaco__sig__1__")]
+    err = [line.split("\r")[-1] for line in capsys.readouterr().err.splitlines()]
+    assert e.value.code == 130 and sum(line.startswith("SIGINT: the run stops after the iteration in flight") for line in err) == 1
+    assert err[-1] == f"rhpo_mjx.py: stopped by SIGINT at iteration 3, with its checkpoint; continue with: python rhpo_mjx.py --resume {run}"
+    (a, host_a), _ = _final_state(alone)
+    every_step = [t for t, v in common.read_scalars(alone).items() if v["steps"] == [8, 16, 24, 32]]
+    assert "charts/episodes" in every_step
+    for d in (run, killed):
+        rh.train(rh.parse_args(["--resume", d]), progress=False)
+        (b, host_b), _ = _final_state(d)
+        assert host_b["iteration"] == 4
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        curves = common.read_scalars(d)
+        assert {t: curves[t]["steps"] for t in every_step} == {t: [8, 16, 24, 32] for t in every_step}, d
+
+
+def test_flags_a_run_ignores_are_named(tmp_path, capsys, monkeypatch):
+    assert rh.ignored(rh.Args(phase="none", bank="runs/x", num_skills=3)) == [
+        "--bank runs/x is ignored: --phase none uses no skills", "--num-skills 3 is ignored: --phase none uses no skills"]
+    assert rh.ignored(rh.Args(phase="early", mid=(1, 2), replay_size=500)) == [
+        "--mid 1 2 is ignored: --phase early draws from --early",
+        "--learning-starts 1000 exceeds --replay-size 500: the learner starts once the replay is full"]
+    assert rh.ignored(rh.Args(bank="runs/x")) == []
+    # on the command line, before anything is built (here the env, which does not exist)
+    with pytest.raises(SystemExit, match="unknown env 'op4'"):
+        rh.main(["--phase", "none", "--bank", "runs/x", "--env", "op4", "--run-root", str(tmp_path)])
+    assert capsys.readouterr().err.splitlines()[0] == "rhpo_mjx.py: --bank runs/x is ignored: --phase none uses no skills"
+    # a resume's checks answer before anything is built
+    monkeypatch.setattr(rh, "build", lambda *a: pytest.fail("built before the resume checks"))
+    run = tmp_path / "no_checkpoint"
+    run.mkdir()
+    common.write_run_config(str(run), rh.Args(phase="none", exp_name="rhpo_none"))
+    with pytest.raises(SystemExit, match="holds no complete checkpoint"):
+        rh.main(["--resume", str(run)])
+    assert os.listdir(run) == ["config.json"]
 
 
 def test_auto_run_records_its_skills_as_the_other_phases_do(tmp_path, capsys):

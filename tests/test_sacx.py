@@ -6,6 +6,9 @@ import glob
 import json
 import math
 import os
+import shutil
+import signal
+import time
 
 import jax
 import jax.numpy as jnp
@@ -174,8 +177,7 @@ def _tiny(tmp_path, **kw):
 
 def _state(run_dir):
     """The checkpoint of one seed's run directory, without the leading seed axis (of size 1)."""
-    with open(os.path.join(run_dir, "config.json")) as f:
-        args = sx.args_from_config(json.load(f))
+    args = common.read_run_config(run_dir, sx.Args, "sacx_mjx.py")
     fns = sx.build(sx.graph_key(args))
     state, meta = common.restore_checkpoint(run_dir, fns["init_state"](jax.random.PRNGKey(0)[None]), "sacx_mjx.py")
     return {**jax.tree.map(lambda x: x[0], {k: v for k, v in state.items() if k != "env"}), "env": state["env"]}, meta
@@ -219,14 +221,18 @@ def test_smoke_run_writes_learning_curve_csv(full_run):
     assert not np.array_equal(np.asarray(data["action"]), np.asarray(state2["replay"]["data"]["action"]))
 
 
-def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full_run, tmp_path):
+def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full_run, tmp_path, capsys):
     """Seed 1 alone, stopped halfway and resumed, ends exactly where seed 1 alone uninterrupted
     ends; seed 1 of the two-seed process collected the same data and counts (see assert_same_seed)."""
     args, pair_dir = full_run
     alone = sx.train(_tiny(tmp_path, exp_name="alone"))
     # checkpoint_every=0: this first part checkpoints only at its end, which resume starts from
     first = sx.train(_tiny(tmp_path, exp_name="part", total_env_steps=20, checkpoint_every=0))
-    resumed = sx.train(dataclasses.replace(sx.Args(), resume=first, total_env_steps=40))
+    capsys.readouterr()
+    sx.main(["--resume", first])  # --total-env-steps 20 is the run's: 2 iterations, both done
+    assert "K=2 learner steps per seed and iteration, 2 iterations" in capsys.readouterr().err
+    assert sx.parse_args(["--resume", first, "--checkpoint-every", "100"]).checkpoint_every == 100  # given, at its default
+    resumed = sx.train(sx.parse_args(["--resume", first, "--total-env-steps", "40"]))
     assert resumed == first
     a, meta_a = _state(alone)
     b, meta_b = _state(resumed)
@@ -249,6 +255,62 @@ def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full
     assert "\n" not in str(e.value)
 
 
+def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(tmp_path, monkeypatch, capsys):
+    """SIGTERM in iteration 3: the run finishes it, checkpoints, says so in one line and exits with
+    143; resumed, it ends bit-exactly where one without a stop does. A copy taken right after the
+    checkpoint of iteration 2 (what a kill -9 there leaves), resumed, has curves without a hole."""
+    alone = sx.train(_tiny(tmp_path / "alone", exp_name="alone"))
+    killed = str(tmp_path / "killed")
+    save, due = common.save_checkpoint, common.checkpoint_due
+
+    def save_then_copy(run_dir, step, state, meta):
+        save(run_dir, step, state, meta)
+        if step == 2:
+            shutil.copytree(run_dir, killed)
+
+    def due_then_signal(iteration, *rest):
+        if iteration == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.5)  # for the thread that watches for signals
+        return due(iteration, *rest)
+
+    monkeypatch.setattr(common, "save_checkpoint", save_then_copy)
+    monkeypatch.setattr(common, "checkpoint_due", due_then_signal)
+    argv = [w for k, v in dataclasses.asdict(_tiny(tmp_path, exp_name="sig")).items()
+            if v != getattr(sx.Args(), k) for w in common.flag_text(k, v).split()]
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        sx.main(argv)
+    monkeypatch.undo()
+    (run,) = glob.glob(os.path.join(tmp_path, "jaco__sig__1__*"))
+    err = [line.split("\r")[-1] for line in capsys.readouterr().err.splitlines()]
+    assert e.value.code == 143 and sum(line.startswith("SIGTERM: the run stops after the iteration in flight") for line in err) == 1
+    assert err[-1] == f"sacx_mjx.py: stopped by SIGTERM at iteration 3, with its checkpoint; continue with: python sacx_mjx.py --resume {run}"
+    a, _ = _state(alone)
+    every_step = [t for t, v in common.read_scalars(alone).items() if v["steps"] == [10, 20, 30, 40]]
+    assert "perf/env_steps_per_s" in every_step
+    for d in (run, killed):
+        sx.train(sx.parse_args(["--resume", d]))
+        b, meta = _state(d)
+        assert meta["iteration"] == 4
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        curves = common.read_scalars(d)
+        assert {t: curves[t]["steps"] for t in every_step} == {t: [10, 20, 30, 40] for t in every_step}, d
+
+
+def test_flags_a_run_ignores_are_named_and_a_small_replay_still_learns():
+    assert sx.ignored(sx.Args(sacq_temperature=2.0, learner_steps=8, samples_per_insert=4.0)) == [
+        "--sacq-temperature 2.0 is ignored: --schedule sacu draws intentions uniformly",
+        "--samples-per-insert 4.0 is ignored: --learner-steps 8 sets the learner steps"]
+    assert sx.ignored(sx.Args(schedule="sacq", sacq_temperature=2.0)) == []
+    small = sx.Args(num_envs=2, replay_size=16, batch_size=2, learning_starts=1000)
+    assert sx.ignored(small) == ["--learning-starts 1000 exceeds --replay-size 16: the learner starts once the replay "
+                                 "is full"]
+    assert [sx.learns(small, it) for it in range(9)] == [False] * 7 + [True] * 2  # full after 8 collects of 2
+    assert [sx.learns(sx.Args(num_envs=2, batch_size=2, learning_starts=4), it) for it in range(3)] == [False, True, True]
+
+
 def test_bad_input_is_one_line_before_a_run_dir_is_made(tmp_path):
     for argv, match in [(["--checkpoint-every", "-1"], r"--checkpoint-every must be >= 0, got -1"),
                         (["--checkpoint-every-s", "-1"], r"--checkpoint-every-s must be >= 0, got -1.0"),
@@ -263,7 +325,8 @@ def test_bad_input_is_one_line_before_a_run_dir_is_made(tmp_path):
         assert os.listdir(tmp_path) == [], argv
 
 
-def test_resume_of_a_run_without_a_checkpoint_says_what_happened(tmp_path):
+def test_resume_of_a_run_without_a_checkpoint_says_what_happened(tmp_path, monkeypatch):
+    monkeypatch.setattr(sx, "build", lambda *a: pytest.fail("built before the resume checks"))
     with open(tmp_path / "config.json", "w") as f:  # what a run killed before its first checkpoint has
         json.dump(dataclasses.asdict(sx.Args()), f)
     with pytest.raises(SystemExit, match="holds no complete checkpoint: the run stopped before it wrote its first one"):

@@ -11,8 +11,11 @@ import io
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
+import types
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +33,11 @@ TINY = dict(env="op3", episode_length=20, num_envs=4, traj_len=10, model_replay_
 
 def tiny_args(tmp_path, **kw):
     return S.Args(**{**TINY, "run_root": str(tmp_path), **kw})
+
+
+def tiny_argv(tmp_path, **kw):
+    """The command line of `tiny_args(tmp_path, **kw)`."""
+    return [word for k, v in {**TINY, "run_root": str(tmp_path), **kw}.items() for word in common.flag_text(k, v).split()]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -458,7 +466,7 @@ def runs(tiny, tmp_path_factory):
     part = S.train(tiny_args(tmp_path, exp_name="part", max_iterations=2, checkpoint_every=0, checkpoint_every_s=1e-9),
                    progress=False)
     assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == ["1", "2"]
-    S.train(S.Args(resume=part, max_iterations=4), progress=False)
+    S.train(S.parse_args(["--resume", part, "--max-iterations", "4"]), progress=False)
     return full, part, out.getvalue() + err.getvalue()
 
 
@@ -599,6 +607,129 @@ def test_damaged_checkpoint_is_one_line_and_nothing_else(runs, tmp_path):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"selmo_mjx.py: error: checkpoint {run}/checkpoints/4 is damaged ("), \
         r.stderr[-3000:]
+
+
+def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(tiny, runs, tmp_path, monkeypatch,
+                                                                                capsys):
+    """SIGTERM in iteration 3 (a cluster's preemption): the run finishes that iteration, writes its
+    checkpoint, prints one line and exits with 143; resumed, it ends bit-exactly where the run
+    without a stop ends. A copy of the run directory taken right after the checkpoint of iteration
+    2 is what a kill -9 there leaves: resumed, its curves have no hole and no step twice."""
+    _, _, learner = tiny
+    full, _, _ = runs
+    killed = str(tmp_path / "killed")
+    save, due = common.save_checkpoint, common.checkpoint_due
+
+    def save_then_copy(run_dir, step, state, meta):
+        save(run_dir, step, state, meta)
+        if step == 2:
+            shutil.copytree(run_dir, killed)
+
+    def due_then_signal(iteration, *rest):
+        if iteration == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.5)  # for the thread that watches for signals
+        return due(iteration, *rest)
+
+    monkeypatch.setattr(common, "save_checkpoint", save_then_copy)
+    monkeypatch.setattr(common, "checkpoint_due", due_then_signal)
+    with pytest.raises(SystemExit) as e:
+        S.main(tiny_argv(tmp_path, exp_name="signalled", max_iterations=4))
+    monkeypatch.undo()
+    assert e.value.code == 143
+    (run,) = glob.glob(os.path.join(tmp_path, "op3__signalled__1__*"))
+    err = [line.split("\r")[-1] for line in capsys.readouterr().err.splitlines()]  # what the progress bar left
+    notices = [line for line in err if line.startswith("SIGTERM")]
+    assert len(notices) == 1 and notices[0].startswith("SIGTERM: the run stops after the iteration in flight (one takes ")
+    assert notices[0].endswith(" here) and writes a checkpoint; Ctrl-C again exits now, without one"), notices
+    assert err[-1] == (f"selmo_mjx.py: stopped by SIGTERM at iteration 3, with its checkpoint; continue with: "
+                       f"python selmo_mjx.py --resume {run}")
+    assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["2", "3"]
+
+    ts_full, meta_full = _final_state(full, learner)
+    steps_full = {t: v["steps"] for t, v in common.read_scalars(full).items()}
+    every_iteration = [t for t, steps in steps_full.items() if steps == [1, 2, 3, 4]]
+    assert "charts/episodes" in every_iteration and "losses/model_loss" in every_iteration
+    for d in (run, killed):
+        S.train(S.parse_args(["--resume", d]), progress=False)  # --max-iterations 4 from its config
+        ts, meta = _final_state(d, learner)
+        assert meta["iteration"] == 4 and meta["episodes"] == meta_full["episodes"]
+        for a, b in zip(jax.tree.leaves(ts_full), jax.tree.leaves(ts)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_array_equal(S.load_bank(os.path.join(d, "bank")).episodes,
+                                      S.load_bank(os.path.join(full, "bank")).episodes)
+        curves = common.read_scalars(d)
+        assert {t: curves[t]["steps"] for t in every_iteration} == {t: [1, 2, 3, 4] for t in every_iteration}, d
+    # --max-iterations 4, given to neither resume, held: a resume at it has nothing to do
+    S.train(S.parse_args(["--resume", run]), progress=False)
+    assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["3", "4"] and _final_state(run, learner)[1]["iteration"] == 4
+
+
+def test_resume_keeps_the_flags_not_given_and_takes_those_given(runs, capsys):
+    """`part` started with --max-iterations 2 and was resumed with --max-iterations 4."""
+    _, part, _ = runs
+    args = S.parse_args(["--resume", part])
+    assert (args.max_iterations, args.total_episodes, args.checkpoint_every, args.evaluate_at_end) == (4, 100_000, 0, False)
+    args = S.parse_args(["--resume", part, "--max-iterations", "0", "--evaluate-at-end", "--total-episodes", "600"])
+    assert (args.max_iterations, args.evaluate_at_end, args.total_episodes) == (0, True, 600)  # defaults, given
+    assert capsys.readouterr().err == ""
+    args = S.parse_args(["--resume", part, "--num-envs", "8", "--no-stagger-episodes"])
+    assert args.num_envs == 4 and args.stagger_episodes and args.resume == part
+    assert capsys.readouterr().err.splitlines() == [
+        f"selmo_mjx.py: --num-envs 8 is ignored: {part} continues with its own --num-envs 4 (--resume in --help lists "
+        "the flags a resume may change)",
+        f"selmo_mjx.py: --no-stagger-episodes is ignored: {part} continues with its own --stagger-episodes (--resume in "
+        "--help lists the flags a resume may change)"]
+    line = S.cpu_expectation(S.Args(max_iterations=3), 200, 512, 512)
+    assert "this run needs up to 3 iterations" in line, line
+    assert "needs up to 1 iterations" in S.cpu_expectation(S.Args(max_iterations=3), 200, 512, 512, iterations_done=2)
+
+
+def test_a_full_disk_is_one_line_and_keeps_what_was_written(tiny, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: types.SimpleNamespace(total=100, used=100, free=0))
+    with pytest.raises(SystemExit) as e:
+        S.main(tiny_argv(tmp_path, max_iterations=1))
+    (run,) = glob.glob(os.path.join(tmp_path, "op3__selmo__1__*"))
+    msg = str(e.value)
+    assert msg.startswith("selmo_mjx.py: error: No space left on device for a checkpoint of ") and "\n" not in msg, msg
+    assert msg.endswith(f"({run}/checkpoints/1): free space on that disk; a run continues from its last checkpoint "
+                        "with --resume RUN (the checkpoints written so far are intact)"), msg
+    assert not os.path.exists(os.path.join(run, "checkpoints")) and len(S.load_bank(os.path.join(run, "bank"))) == 1
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_resume_checks_answer_before_anything_is_built(runs, tmp_path, monkeypatch):
+    full, _, _ = runs
+    monkeypatch.setattr(S, "get_learner", lambda args: pytest.fail("built before the resume checks"))
+    run = tmp_path / "no_checkpoint"
+    run.mkdir()
+    shutil.copy(os.path.join(full, "config.json"), run)
+    with pytest.raises(SystemExit, match="holds no complete checkpoint"):
+        S.main(["--resume", str(run)])
+    for name, text, match in [("list", "[]", r"config.json is damaged \(a JSON list, not the run's flags\)"),
+                              ("cut", '{"env": "op3", "num_en', r"config.json is damaged \(JSONDecodeError: "),
+                              ("type", '{"num_envs": "four"}', r"config.json is damaged: num_envs is 'four', not of type int"),
+                              ("rhpo", '{"phase": "mid", "bank": "x"}', r"config.json was not written by selmo_mjx.py: "
+                                                                        r"it sets bank, phase, which selmo_mjx.py")]:
+        run = tmp_path / name
+        run.mkdir()
+        (run / "config.json").write_text(text)
+        with pytest.raises(SystemExit, match=f"^selmo_mjx.py: error: {run}/{match}") as e:
+            S.main(["--resume", str(run)])
+        assert "\n" not in str(e.value) and os.listdir(run) == ["config.json"]
+    # a bank that a kill damaged: its manifest gone, or shorter than the checkpoint's count
+    for damage, match in [("missing", r"\(manifest.json missing\)"), ("short", r"\(manifest.json lists 2 snapshots, "
+                                                                                r"the checkpoint \d+\)")]:
+        run = str(tmp_path / damage)
+        shutil.copytree(full, run)
+        manifest = os.path.join(run, "bank", "manifest.json")
+        if damage == "missing":
+            os.remove(manifest)
+        else:
+            m = json.load(open(manifest))
+            json.dump({**m, "chunks": m["chunks"][:2]}, open(manifest, "w"))
+        with pytest.raises(SystemExit, match=f"snapshot bank {run}/bank is damaged {match}; restore"):
+            S.main(["--resume", run])
 
 
 # ---------------------------------------------------------------------------------------------
