@@ -6,7 +6,8 @@ Per run: iterations, episodes, median seconds per iteration, learner updates; li
 snapshots evaluated during training (`timeline/`, policy mean, 20 rollouts; its maximum, raw and
 smoothed over the evaluated points, and the episodes of the points at >= 5) and of the training
 rollouts; the policy stddev; the curiosity reward; and the observation groups with the largest
-share of the reward's squared error (mean over the last 20 iterations).
+share of the world model's squared error over all dimensions, those left out of the reward
+included (mean over the last 20 iterations).
 """
 
 import argparse
