@@ -29,7 +29,7 @@ import math
 import os
 import sys
 import time
-from typing import Any, Callable, NamedTuple, Optional, Sequence
+from typing import Any, Callable, Literal, NamedTuple, Optional, Sequence
 
 import common
 from common import export_bank, load_bank  # noqa: F401  (the bank's readers, as the docs name them)
@@ -124,6 +124,10 @@ class Args:
     """Adam learning rate of the MPO dual variables (acme: 1e-2)."""
     grad_norm_clip: float = 40.0
     """Global gradient-norm clip of each network (acme: 40)."""
+    matmul_dtype: Literal["float32", "bfloat16"] = "float32"
+    """The networks' layers compute in this type; params, losses, optimisers and evaluation stay float32."""
+    gpu_command_buffers: Literal["default", "loops"] = "default"
+    """loops: XLA also records the learner's scan loops as CUDA graphs (fewer launches, same math; GPU only)."""
     discount: float = 0.99
     """Discount gamma (acme: 0.99)."""
     retrace_lambda: float = 0.95
@@ -239,14 +243,15 @@ class Policy(nn.Module):
     hidden: Sequence[int] = (256, 256, 128)
     init_scale: float = 0.7
     min_scale: float = 1e-6
+    dtype: Any = jnp.float32  # of the layers' computation (--matmul-dtype); outputs are float32
 
     @nn.compact
     def __call__(self, obs):
         x = obs
         for i, h in enumerate(self.hidden):
-            x = nn.elu(nn.Dense(h, name=f"hidden_{i}")(x))
-        mean = nn.Dense(self.action_size, kernel_init=_small_init, name="mean")(x)
-        raw = nn.Dense(self.action_size, kernel_init=_small_init, name="stddev")(x)
+            x = nn.elu(nn.Dense(h, dtype=self.dtype, name=f"hidden_{i}")(x))
+        mean = nn.Dense(self.action_size, kernel_init=_small_init, dtype=self.dtype, name="mean")(x).astype(jnp.float32)
+        raw = nn.Dense(self.action_size, kernel_init=_small_init, dtype=self.dtype, name="stddev")(x).astype(jnp.float32)
         # acme's MultivariateNormalDiagHead: stddev starts at init_scale, never below min_scale.
         std = jax.nn.softplus(raw) * (self.init_scale / jax.nn.softplus(0.0)) + self.min_scale
         return mean, std
@@ -256,13 +261,15 @@ class Critic(nn.Module):
     """Q: [tanh(input), 512, elu, 512, elu, 256, elu, 1] on (normalised obs, clipped action)."""
 
     hidden: Sequence[int] = (512, 512, 256)
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, obs, action):
         x = jnp.tanh(jnp.concatenate([obs, jnp.clip(action, -1.0, 1.0)], axis=-1))
         for i, h in enumerate(self.hidden):
-            x = nn.elu(nn.Dense(h, name=f"hidden_{i}")(x))
-        return nn.Dense(1, kernel_init=nn.initializers.truncated_normal(0.01), name="q")(x)[..., 0]
+            x = nn.elu(nn.Dense(h, dtype=self.dtype, name=f"hidden_{i}")(x))
+        q = nn.Dense(1, kernel_init=nn.initializers.truncated_normal(0.01), dtype=self.dtype, name="q")(x)
+        return q[..., 0].astype(jnp.float32)
 
 
 class WorldModel(nn.Module):
@@ -270,13 +277,21 @@ class WorldModel(nn.Module):
 
     state_dim: int
     hidden: Sequence[int] = (256, 256)
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, obs, action):
         x = jnp.concatenate([obs, jnp.clip(action, -1.0, 1.0)], axis=-1)
         for i, h in enumerate(self.hidden):
-            x = nn.elu(nn.Dense(h, name=f"hidden_{i}")(x))
-        return nn.Dense(self.state_dim, name="out")(x)
+            x = nn.elu(nn.Dense(h, dtype=self.dtype, name=f"hidden_{i}")(x))
+        return nn.Dense(self.state_dim, dtype=self.dtype, name="out")(x).astype(jnp.float32)
+
+
+def make_networks(args: Args, obs_size: int, act_size: int) -> tuple[Policy, Critic, WorldModel]:
+    """(policy, critic, world model) at the paper's sizes, computing in --matmul-dtype."""
+    dtype = jnp.dtype(args.matmul_dtype)
+    return (Policy(act_size, init_scale=args.policy_init_scale, min_scale=args.policy_min_scale, dtype=dtype),
+            Critic(dtype=dtype), WorldModel(obs_size, dtype=dtype))
 
 
 def policy_module_from_params(params, init_scale: float = 0.7, min_scale: float = 1e-6) -> Policy:
@@ -706,9 +721,7 @@ def make_learner(args: Args, env) -> Learner:
     dev = ONE_DEVICE if D == 1 else mesh_devices(D)
     B = args.batch_size // D  # this device's share of the batch (all of it on one device)
 
-    policy = Policy(act_size, init_scale=args.policy_init_scale, min_scale=args.policy_min_scale)
-    critic = Critic()
-    world_model = WorldModel(obs_size)
+    policy, critic, world_model = make_networks(args, obs_size, act_size)
     model_tx, policy_tx, critic_tx, dual_tx = make_optimizers(args)
     norm = lambda o: normalize_obs(o, low, high)  # noqa: E731
     reward_weights = jnp.asarray(reward_dim_weights(args, env))
@@ -1344,6 +1357,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
 
     def run() -> Optional[str]:
         args = parse_args(argv)
+        if args.gpu_command_buffers == "loops":  # read when JAX makes its GPU client, after this
+            envs.add_xla_flag("--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL")
         if args.capture_video and "MUJOCO_GL" not in os.environ:
             os.environ["MUJOCO_GL"] = "egl"  # headless rendering
         if args.capture_video:

@@ -175,13 +175,13 @@ def test_value_rows_hold_every_bootstrapped_next_state():
     assert int(rows[1, 0]) == 1 and int(rows[0, 2]) == T + 1 and int(rows[1, T - 1]) == T
 
 
-def test_world_model_loss_decreases_on_a_fixed_batch():
+def _world_model_loss_curve(model, seed: int, steps: int = 200, every: int = 20) -> np.ndarray:
+    """The world-model loss on one fixed batch, before and after every `every` of `steps` Adam steps."""
     rng = np.random.default_rng(0)
     obs = jnp.asarray(rng.uniform(-1, 1, (64, 7)), jnp.float32)
     act = jnp.asarray(rng.uniform(-1, 1, (64, 3)), jnp.float32)
     nxt = jnp.clip(obs + 0.3 * jnp.tanh(act @ jnp.ones((3, 7))) - 0.1 * obs, -1, 1)
-    model = S.WorldModel(7)
-    params = model.init(jax.random.PRNGKey(0), obs[0], act[0])
+    params = model.init(jax.random.PRNGKey(seed), obs[0], act[0])
     tx = optax.adam(3e-4)
     opt = tx.init(params)
     loss_fn = jax.jit(lambda p: jnp.mean(S.world_model_errors(p, model, obs, act, nxt, True)))
@@ -192,10 +192,37 @@ def test_world_model_loss_decreases_on_a_fixed_batch():
         up, o = tx.update(grads, o, p)
         return optax.apply_updates(p, up), o
 
-    first = float(loss_fn(params))
-    for _ in range(200):
+    curve = [float(loss_fn(params))]
+    for i in range(steps):
         params, opt = step(params, opt)
-    assert float(loss_fn(params)) < 0.5 * first
+        if (i + 1) % every == 0:
+            curve.append(float(loss_fn(params)))
+    return np.asarray(curve)
+
+
+def test_world_model_loss_decreases_on_a_fixed_batch():
+    curve = _world_model_loss_curve(S.WorldModel(7), seed=0)
+    assert curve[-1] < 0.5 * curve[0]
+
+
+def test_bfloat16_matmuls_keep_the_loss_curve_within_seed_noise():
+    """--matmul-dtype bfloat16 reaches all three networks, which then compute in bfloat16 (their
+    outputs differ from float32's) but return float32, and the world model's loss curve from one
+    init stays within the spread that the init seed alone gives in float32."""
+    networks = S.make_networks(S.Args(matmul_dtype="bfloat16"), 7, 3)
+    assert [n.dtype for n in networks] == [jnp.bfloat16] * 3
+    assert [n.dtype for n in S.make_networks(S.Args(), 7, 3)] == [jnp.float32] * 3
+    model, f32_model = networks[2], S.WorldModel(7)
+    obs, act = jnp.full((7,), 0.3), jnp.full((3,), -0.2)
+    params = f32_model.init(jax.random.PRNGKey(0), obs, act)
+    out, f32_out = model.apply(params, obs, act), f32_model.apply(params, obs, act)
+    assert out.dtype == jnp.float32 and 0 < float(jnp.max(jnp.abs(out - f32_out))) < 0.05
+
+    f32 = np.stack([_world_model_loss_curve(f32_model, seed) for seed in (0, 1, 2)])
+    bf16 = _world_model_loss_curve(model, seed=0)
+    spread = f32.max(0) - f32.min(0)
+    assert bf16[-1] < 0.5 * bf16[0]
+    np.testing.assert_array_less(np.abs(bf16 - f32[0]), spread + 1e-6)
 
 
 def test_curiosity_reward_by_hand():
