@@ -44,6 +44,8 @@ class Args:
     """Name of the experiment (part of the run directory name)."""
     seed: int = 1
     """Seed of the whole run (env resets, network init, sampling)."""
+    num_seeds: int = 1
+    """Train seeds seed .. seed+num_seeds-1 side by side in one process, one run directory and bank each (README, "seeds")."""
     env: str = "op3"
     """Environment name for `envs.make` (op3, jaco)."""
     episode_length: Optional[int] = None
@@ -978,9 +980,16 @@ def make_learner(args: Args, env) -> Learner:
              (np.asarray(low), np.asarray(high)), D)
     if D > 1:
         return data_parallel(init, iteration, parts, D)
+    if args.num_seeds > 1:  # S independent learners: every leaf gains a leading seed axis
+        init, iteration = jax.vmap(init), jax.vmap(iteration)  # init then takes the seeds' keys [S, 2]
     one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     return Learner(jax.jit(init), jax.jit(iteration, donate_argnums=0), *parts, one,
                    lambda fn, out_specs=None, **kw: jax.jit(fn, **kw))
+
+
+def seed_state(ts: TrainState, i: int) -> TrainState:
+    """Seed i's TrainState of a --num-seeds run: the state a one-seed run of that seed would hold."""
+    return jax.tree.map(lambda x: x[i], ts)
 
 
 # =============================================================================================
@@ -1090,6 +1099,14 @@ def validate_args(args: Args) -> None:
                              f"--num-devices {d}: every device holds an equal share")
     if d > jax.device_count():
         raise ValueError(f"--num-devices {d} but only {jax.device_count()} device(s) visible")
+    if args.num_seeds < 1:
+        raise ValueError(f"--num-seeds must be positive, got {args.num_seeds}")
+    if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
+        raise ValueError("--track logs one W&B run per process: use --num-seeds 1 with --track "
+                         "(TensorBoard gets every seed's logs either way)")
+    if args.num_seeds > 1 and d > 1:
+        raise ValueError(f"--num-seeds {args.num_seeds} runs its seeds on one device; pass --num-devices 1 "
+                         "(or one seed per process with --num-devices)")
 
 
 def parse_env_config(items: Sequence[str]) -> dict:
@@ -1171,55 +1188,72 @@ def evaluate_run(run_dir: str, args: Args) -> dict:
 
 
 def train(args: Args, progress: bool = True) -> str:
-    """Run (or resume) a SelMo experiment; returns the run directory. A resume (`args.resume`)
-    takes every field from the run's config.json except the RESUMABLE ones, which come from `args`
-    (`parse_args` gives them the run's values unless a command line sets them). SIGINT or SIGTERM
-    stops the run after the iteration in flight, with a checkpoint, and raises common.Stopped."""
+    """Run (or resume) a SelMo experiment; returns the (first seed's) run directory. A resume
+    (`args.resume`) takes every field from the run's config.json except the RESUMABLE ones, which
+    come from `args` (`parse_args` gives them the run's values unless a command line sets them).
+    With --num-seeds S the seeds run side by side, one run directory, bank and checkpoint each,
+    until every seed has reached --total-episodes; each directory resumes as a one-seed run.
+    SIGINT or SIGTERM stops the run after the iteration in flight, with a checkpoint, and raises
+    common.Stopped."""
     from tqdm import tqdm
 
     resuming = args.resume is not None
     if resuming:  # every check a resume can fail, before anything is built: seconds, not a compile
-        run_dir = args.resume
         args = common.resumed_args(args, "selmo_mjx.py", RESUMABLE, upgrade_config)
-        step, meta = common.checkpoint_to_resume(run_dir, "selmo_mjx.py")
-        common.bank_check(os.path.join(run_dir, "bank"), meta["bank_count"])
+        step, meta = common.checkpoint_to_resume(args.resume, "selmo_mjx.py")
+        common.bank_check(os.path.join(args.resume, "bank"), meta["bank_count"])
     else:
         common.check_run_root(args.run_root)
     validate_args(args)
     # The resolved device count goes into config.json: the replay shards fix it for resumes.
     args = dataclasses.replace(args, num_devices=resolve_num_devices(args))
     env, learner = get_learner(args)  # unknown env / bad override -> ValueError from envs
-    if not resuming:
-        run_dir = os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
-        if os.path.exists(run_dir):
-            raise ValueError(f"run directory {run_dir} exists; wait a second or change --exp-name")
-        os.makedirs(run_dir)
-        common.write_run_config(run_dir, args)
-    config = {k: v for k, v in dataclasses.asdict(args).items() if k != "resume"}
-    bank_path = os.path.join(run_dir, "bank")
+    # Each seed as a run of its own: its config (what a resume of its directory reads) and bank.
+    S = args.num_seeds
+    seed_args = [dataclasses.replace(args, seed=args.seed + i, num_seeds=1) for i in range(S)]
+    if resuming:
+        run_dirs = [args.resume]
+    else:
+        stamp = int(time.time())
+        run_dirs = [os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{a.seed}__{stamp}") for a in seed_args]
+        for run_dir in run_dirs:
+            if os.path.exists(run_dir):
+                raise ValueError(f"run directory {run_dir} exists; wait a second or change --exp-name")
+        for run_dir, a in zip(run_dirs, seed_args):
+            os.makedirs(run_dir)
+            common.write_run_config(run_dir, a)
+    configs = [{k: v for k, v in dataclasses.asdict(a).items() if k != "resume"} for a in seed_args]
+    bank_paths = [os.path.join(d, "bank") for d in run_dirs]
     k_model, k_policy = learner_steps(args)
+    one_seed = (lambda ts, i: ts) if S == 1 else seed_state  # noqa: E731
 
     # Committed to the device(s) like a restored state, so a resumed run hits the same compiled code.
-    ts = jax.device_put(learner.init(jax.random.PRNGKey(args.seed)), learner.sharding)
-    host = dict(iteration=0, episodes=0, env_steps=0, wall_time=0.0, bank_count=0, last_snapshot_episodes=-1)
+    keys = [jax.random.PRNGKey(a.seed) for a in seed_args]
+    ts = jax.device_put(learner.init(keys[0] if S == 1 else jnp.stack(keys)), learner.sharding)
+    hosts = [dict(iteration=0, episodes=0, env_steps=0, wall_time=0.0, bank_count=0, last_snapshot_episodes=-1)
+             for _ in run_dirs]
     if resuming:
-        ts, host = common.restore_checkpoint(run_dir, ts, "selmo_mjx.py", step)
-        common.bank_truncate(bank_path, host["bank_count"])  # drop snapshots taken after that checkpoint
-        common.write_run_config(run_dir, args)  # with the flags this resume changed, for the next one
+        ts, hosts[0] = common.restore_checkpoint(args.resume, ts, "selmo_mjx.py", step)
+        common.bank_truncate(bank_paths[0], hosts[0]["bank_count"])  # drop snapshots taken after that checkpoint
+        common.write_run_config(args.resume, args)  # with the flags this resume changed, for the next one
     else:
-        common.bank_create(bank_path, args.env, env.observation_bounds, config, common.code_version(__file__))
+        for path, config in zip(bank_paths, configs):
+            common.bank_create(path, args.env, env.observation_bounds, config, common.code_version(__file__))
 
     cleanup = contextlib.ExitStack()  # undone in reverse order however the run ends
     with cleanup:
         if args.track:
-            cleanup.callback(common.start_wandb(args, run_dir, config))
-        writer = common.summary_writer(run_dir)
-        cleanup.callback(lambda: writer.close())  # the writer of the moment (`checkpoint` replaces it)
+            cleanup.callback(common.start_wandb(args, run_dirs[0], configs[0]))
+        writers = [common.summary_writer(d) for d in run_dirs]
+        cleanup.callback(lambda: [w.close() for w in writers])  # the writers of the moment (`checkpoint` replaces them)
         if not resuming:
-            writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in config.items()))
+            together = f" (trained in one process with seeds {[a.seed for a in seed_args]})" if S > 1 else ""
+            for w, config in zip(writers, configs):
+                w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
+                    f"|{k}|{v}|" for k, v in config.items()) + together)
         # What an iteration takes, for eta_max and the line a stop signal prints: on a CPU the estimate
         # until an iteration that ran the learner reports (a small run's first ones wait for data).
-        estimate = (common.cpu_iteration_s(args.env, args.num_envs, args.traj_len, k_model + k_policy, args.batch_size)
+        estimate = (S * common.cpu_iteration_s(args.env, args.num_envs, args.traj_len, k_model + k_policy, args.batch_size)
                     if jax.default_backend() == "cpu" else None)
         started, iteration_s = [False], [estimate]
         stop_signal, undo_signals = common.stop_on_signals(
@@ -1227,105 +1261,119 @@ def train(args: Args, progress: bool = True) -> str:
         cleanup.callback(undo_signals)
 
         if progress:  # compiling takes ~1 min on a GPU and several on a CPU: say so before the wait
-            print(f"run directory: {run_dir}\ncompiling one iteration ({args.num_envs} actors x {args.traj_len} steps, "
-                  f"{k_model} model + {k_policy} policy steps) on {jax.devices()[0].device_kind} ...", flush=True)
+            size = f"{args.num_envs} actors x {args.traj_len} steps, {k_model} model + {k_policy} policy steps"
+            print(f"run director{'y' if S == 1 else 'ies'}: {', '.join(run_dirs)}\ncompiling one iteration ("
+                  + (size if S == 1 else f"{S} seeds, each {size}") + f") on {jax.devices()[0].device_kind} ...", flush=True)
             if jax.default_backend() == "cpu":  # an iteration is minutes here: say how many before the first
-                print(cpu_expectation(args, env.episode_length, k_model, k_policy, host["iteration"], host["episodes"]),
-                      flush=True)
+                print(cpu_expectation(args, env.episode_length, k_model, k_policy, hosts[0]["iteration"],
+                                      hosts[0]["episodes"]), flush=True)
         t0 = time.time()
         iteration_fn = learner.iteration.lower(ts).compile()  # compile once, outside the timed loop
-        writer.add_scalar("perf/compile_s", time.time() - t0, host["iteration"])
+        for w in writers:
+            w.add_scalar("perf/compile_s", time.time() - t0, hosts[0]["iteration"])
         if progress:
             print(f"compiled in {time.time() - t0:.0f} s", flush=True)
 
-        def snapshot(ts):
-            params = jax.tree.map(lambda x: np.asarray(x)[None], jax.device_get(ts.policy_params))
-            host["bank_count"] = common.bank_append(bank_path, params, [host["episodes"]], [host["wall_time"]])
+        def snapshot(ts, i):
+            host = hosts[i]
+            params = jax.tree.map(lambda x: np.asarray(x)[None], jax.device_get(one_seed(ts, i).policy_params))
+            host["bank_count"] = common.bank_append(bank_paths[i], params, [host["episodes"]], [host["wall_time"]])
             host["last_snapshot_episodes"] = host["episodes"]
             if args.eval_every_snapshots and (host["bank_count"] - 1) % args.eval_every_snapshots == 0:
                 # One snapshot per job (chunk 1): one compiled evaluator for the whole run.
-                res = evaluate_snapshots(env, env.observation_bounds, params, jax.random.PRNGKey(args.seed),
-                                         args.eval_rollouts, snapshot_chunk=1)
+                res = evaluate_snapshots(env, env.observation_bounds, params, keys[i], args.eval_rollouts,
+                                         snapshot_chunk=1)
                 for t in env.task_names:
-                    writer.add_scalar(f"timeline/{t}_return", float(res[f"{t}_mean"][0]), host["episodes"])
-                writer.add_scalar("timeline/episode_length", float(res["length_mean"][0]), host["episodes"])
+                    writers[i].add_scalar(f"timeline/{t}_return", float(res[f"{t}_mean"][0]), host["episodes"])
+                writers[i].add_scalar("timeline/episode_length", float(res["length_mean"][0]), host["episodes"])
 
         last_checkpoint = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
 
         def checkpoint(ts):
-            nonlocal writer
-            writer = common.flush_writer(writer)  # the curves reach at least as far as the checkpoint
-            common.save_checkpoint(run_dir, host["iteration"], ts, host)
+            for i, run_dir in enumerate(run_dirs):
+                writers[i] = common.flush_writer(writers[i])  # the curves reach at least as far as the checkpoint
+                common.save_checkpoint(run_dir, hosts[i]["iteration"], one_seed(ts, i), hosts[i])
             last_checkpoint[0] = time.time()
 
+        def episodes_done() -> int:  # the bar's count: every seed's episodes, each up to --total-episodes
+            return sum(min(h["episodes"], args.total_episodes) for h in hosts)
+
         # The bar shows at once what runs until the first iteration reports (minutes on a CPU).
-        bar = tqdm(total=args.total_episodes, initial=min(host["episodes"], args.total_episodes), unit="ep",
-                   disable=not progress, dynamic_ncols=True)
+        bar = tqdm(total=S * args.total_episodes, initial=episodes_done(), unit="ep", disable=not progress,
+                   dynamic_ncols=True)
         cleanup.callback(bar.close)
-        if host["last_snapshot_episodes"] < 0:
+        if hosts[0]["last_snapshot_episodes"] < 0:
             bar.set_postfix_str("evaluating the initial policy" if args.eval_every_snapshots else "saving the initial policy")
-            snapshot(ts)  # the initial policy: episode 0 of every emergence timeline
+            for i in range(S):
+                snapshot(ts, i)  # the initial policy: episode 0 of every emergence timeline
 
         t_invocation = time.time()
 
-        def done():
-            return (host["episodes"] >= args.total_episodes or 0 < args.max_iterations <= host["iteration"]
-                    or 0 < args.stop_after_s <= time.time() - t_invocation or bool(stop_signal()))
+        def finished() -> bool:
+            return (min(h["episodes"] for h in hosts) >= args.total_episodes
+                    or 0 < args.max_iterations <= hosts[0]["iteration"])
 
-        start_iteration = host["iteration"]
+        def done() -> bool:
+            return finished() or 0 < args.stop_after_s <= time.time() - t_invocation or bool(stop_signal())
+
+        start_iteration = hosts[0]["iteration"]
         learning = [0.0, 0]  # seconds and count of this invocation's iterations that ran the learner
-        bar.set_postfix_str(f"iteration {host['iteration'] + 1} running")
+        bar.set_postfix_str(f"iteration {start_iteration + 1} running")
         if progress:
             cleanup.callback(common.keep_redrawing(bar))
-        cleanup.callback(common.quiet_third_party(os.path.join(run_dir, common.THIRD_PARTY_LOG)))
+        cleanup.callback(common.quiet_third_party(os.path.join(run_dirs[0], common.THIRD_PARTY_LOG)))
         started[0] = True
         while not done():
             t_start = time.time()
-            ts, metrics = iteration_fn(ts)
-            metrics = jax.device_get(metrics)  # the one host round trip of an iteration
+            ts, all_metrics = iteration_fn(ts)
+            all_metrics = jax.device_get(all_metrics)  # the one host round trip of an iteration
             dt = time.time() - t_start
-            episodes = int(round(float(metrics["charts/episodes_this_iter"])))
-            host["iteration"] += 1
-            host["episodes"] += episodes
-            host["env_steps"] += args.num_envs * args.traj_len
-            host["wall_time"] += dt
-            it = host["iteration"]
-            for k, v in metrics.items():
-                writer.add_scalar(k, float(v), it)
-            writer.add_scalar("charts/episodes", host["episodes"], it)
-            writer.add_scalar("charts/env_steps", host["env_steps"], it)
-            sps = args.num_envs * args.traj_len / dt
-            # Each learner's own rate: their sum is neither one's.
-            model_ups, policy_ups = float(metrics["perf/model_updates"]) / dt, float(metrics["perf/policy_updates"]) / dt
-            writer.add_scalar("perf/env_steps_per_s", sps, it)
-            writer.add_scalar("perf/model_updates_per_s", model_ups, it)
-            writer.add_scalar("perf/policy_updates_per_s", policy_ups, it)
-            writer.add_scalar("perf/iteration_s", dt, it)
-            if host["episodes"] // args.snapshot_every_episodes > max(host["last_snapshot_episodes"], 0) // args.snapshot_every_episodes:
-                snapshot(ts)
+            sps = S * args.num_envs * args.traj_len / dt  # throughput of the whole process, the number a user compares
+            for i, (host, writer) in enumerate(zip(hosts, writers)):
+                metrics = all_metrics if S == 1 else {k: v[i] for k, v in all_metrics.items()}
+                host["iteration"] += 1
+                host["episodes"] += int(round(float(metrics["charts/episodes_this_iter"])))
+                host["env_steps"] += args.num_envs * args.traj_len
+                host["wall_time"] += dt
+                it = host["iteration"]
+                for k, v in metrics.items():
+                    writer.add_scalar(k, float(v), it)
+                writer.add_scalar("charts/episodes", host["episodes"], it)
+                writer.add_scalar("charts/env_steps", host["env_steps"], it)
+                # Each learner's own rate: their sum is neither one's.
+                model_ups, policy_ups = float(metrics["perf/model_updates"]) / dt, float(metrics["perf/policy_updates"]) / dt
+                writer.add_scalar("perf/env_steps_per_s", sps, it)
+                writer.add_scalar("perf/model_updates_per_s", model_ups, it)
+                writer.add_scalar("perf/policy_updates_per_s", policy_ups, it)
+                writer.add_scalar("perf/iteration_s", dt, it)
+                every = args.snapshot_every_episodes
+                if host["episodes"] // every > max(host["last_snapshot_episodes"], 0) // every:
+                    snapshot(ts, i)
             if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_checkpoint[0],
                                      args.checkpoint_every_s) and not done():
                 checkpoint(ts)
-            bar.update(min(host["episodes"], args.total_episodes) - bar.n)
-            if float(metrics["perf/model_updates"]):
+            bar.update(episodes_done() - bar.n)
+            if float(np.sum(all_metrics["perf/model_updates"])):
                 learning = [learning[0] + dt, learning[1] + 1]
             iteration_s[0] = learning[0] / learning[1] if learning[1] else estimate or dt
             # tqdm's ETA assumes this iteration's episode count, far too many while OP3 still falls;
             # the bound assumes full-length episodes from now on.
-            iterations_left = math.ceil(max(args.total_episodes - host["episodes"], 0) * env.episode_length
-                                        / (args.num_envs * args.traj_len))
-            bar.set_postfix(it=it, ep_len=f"{float(metrics['charts/episode_length']):.0f}",
-                            r_cur=f"{float(metrics['curiosity/reward_mean']):.3f}", sps=f"{sps:.0f}",
+            iterations_left = math.ceil(max(args.total_episodes - min(h["episodes"] for h in hosts), 0)
+                                        * env.episode_length / (args.num_envs * args.traj_len))
+            first = all_metrics if S == 1 else {k: v[0] for k, v in all_metrics.items()}
+            bar.set_postfix(it=it, ep_len=f"{float(first['charts/episode_length']):.0f}",
+                            r_cur=f"{float(first['curiosity/reward_mean']):.3f}", sps=f"{sps:.0f}",
                             ups=f"{model_ups:.0f}+{policy_ups:.0f}",
                             eta_max=tqdm.format_interval(iterations_left * iteration_s[0]))
-        if host["iteration"] != start_iteration or not resuming:
+        if hosts[0]["iteration"] != start_iteration or not resuming:
             checkpoint(ts)
     if stop_signal():
-        raise common.Stopped(stop_signal(), host["iteration"], f"python selmo_mjx.py --resume {run_dir}")
-    finished = host["episodes"] >= args.total_episodes or 0 < args.max_iterations <= host["iteration"]
-    if args.evaluate_at_end and finished:  # a --stop-after-s chunk of a longer run is not the end
-        evaluate_run(run_dir, args)
-    return run_dir
+        raise common.Stopped(stop_signal(), hosts[0]["iteration"], f"python selmo_mjx.py --resume {run_dirs[0]}"
+                             + (f" (and each of {', '.join(run_dirs[1:])})" if S > 1 else ""))
+    if args.evaluate_at_end and finished():  # a --stop-after-s chunk of a longer run is not the end
+        for run_dir, a in zip(run_dirs, seed_args):
+            evaluate_run(run_dir, a)
+    return run_dirs[0]
 
 
 # A run small enough to watch on a CPU; JACO at 32 envs, below the size that hangs (README, Known problem).

@@ -25,6 +25,7 @@ import pytest
 
 import common
 import selmo_mjx as S
+from same_seed import assert_same_seed
 
 TINY = dict(env="op3", episode_length=20, num_envs=4, traj_len=10, model_replay_size=64, policy_replay_size=64,
             batch_size=8, samples_per_insert=4.0, snapshot_every_episodes=5, checkpoint_every=2,
@@ -550,6 +551,40 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
         _final_state(part, learner)
     with pytest.raises(SystemExit, match="damaged"):
         S.main(["--resume", part])
+
+
+def test_seed_one_of_two_learns_as_it_alone_and_each_seed_resumes_alone(tiny, runs, tmp_path):
+    """--num-seeds 2: one run directory and bank per seed, each a one-seed config. Seed 1 of the
+    pair collects and learns what seed 1 alone does (`runs`' full run; to rounding, see
+    assert_same_seed), seed 2 something else; a pair stopped at iteration 2 and resumed seed by
+    seed ends where seed 1 alone does."""
+    args, env, learner = tiny
+    full, _, _ = runs
+    pair = S.train(tiny_args(tmp_path, exp_name="pair", num_seeds=2, max_iterations=4), progress=False)
+    second = pair.replace("__pair__1__", "__pair__2__")
+    assert S.parse_args(["--resume", second]).seed == 2 and S.parse_args(["--resume", pair]).num_seeds == 1
+    # The learner's floats, the labels the model gives, and MJX's solver quantities (accelerations,
+    # constraint forces: they amplify rounding in the actions to ~1e-3 relative) may differ; the
+    # observations, positions and velocities stay close.
+    learner_floats = ("_params", "_opt", ".duals", "err_mean", "policy_replay", "pipeline_state")
+    (a, host_a), (c, host_c), (d, host_d) = (_final_state(r, learner) for r in (full, pair, second))
+    drop = lambda h: {k: v for k, v in h.items() if k != "wall_time"}  # noqa: E731
+    assert drop(host_c) == drop(host_a) and host_c["iteration"] == 4
+    assert_same_seed(a, c, skip_floats_under=learner_floats, rtol=1e-3)
+    for field in ("qpos", "qvel"):
+        np.testing.assert_allclose(getattr(c.env_state.pipeline_state, field), getattr(a.env_state.pipeline_state, field),
+                                   rtol=1e-3, atol=1e-5, err_msg=field)
+    assert not np.allclose(np.asarray(d.model_replay.data["action"]), np.asarray(c.model_replay.data["action"]))
+    bank_a, bank_c = (S.load_bank(os.path.join(r, "bank")) for r in (full, pair))
+    np.testing.assert_array_equal(bank_c.episodes, bank_a.episodes)
+    assert len(S.load_bank(os.path.join(second, "bank"))) == host_d["bank_count"]
+
+    half = S.train(tiny_args(tmp_path, exp_name="half", num_seeds=2, max_iterations=2), progress=False)
+    for run_dir in (half, half.replace("__half__1__", "__half__2__")):
+        S.train(S.parse_args(["--resume", run_dir, "--max-iterations", "4"]), progress=False)
+    b, host_b = _final_state(half, learner)
+    assert drop(host_b) == drop(host_a)
+    assert_same_seed(a, b, skip_floats_under=learner_floats, rtol=1e-3)
 
 
 def test_evaluate_films_a_snapshot(tiny, runs, offscreen_gl):
