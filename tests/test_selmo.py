@@ -25,6 +25,7 @@ import pytest
 
 import common
 import selmo_mjx as S
+from same_seed import assert_same_seed
 
 TINY = dict(env="op3", episode_length=20, num_envs=4, traj_len=10, model_replay_size=64, policy_replay_size=64,
             batch_size=8, samples_per_insert=4.0, snapshot_every_episodes=5, checkpoint_every=2,
@@ -175,13 +176,13 @@ def test_value_rows_hold_every_bootstrapped_next_state():
     assert int(rows[1, 0]) == 1 and int(rows[0, 2]) == T + 1 and int(rows[1, T - 1]) == T
 
 
-def test_world_model_loss_decreases_on_a_fixed_batch():
+def _world_model_loss_curve(model, seed: int, steps: int = 200, every: int = 20) -> np.ndarray:
+    """The world-model loss on one fixed batch, before and after every `every` of `steps` Adam steps."""
     rng = np.random.default_rng(0)
     obs = jnp.asarray(rng.uniform(-1, 1, (64, 7)), jnp.float32)
     act = jnp.asarray(rng.uniform(-1, 1, (64, 3)), jnp.float32)
     nxt = jnp.clip(obs + 0.3 * jnp.tanh(act @ jnp.ones((3, 7))) - 0.1 * obs, -1, 1)
-    model = S.WorldModel(7)
-    params = model.init(jax.random.PRNGKey(0), obs[0], act[0])
+    params = model.init(jax.random.PRNGKey(seed), obs[0], act[0])
     tx = optax.adam(3e-4)
     opt = tx.init(params)
     loss_fn = jax.jit(lambda p: jnp.mean(S.world_model_errors(p, model, obs, act, nxt, True)))
@@ -192,10 +193,37 @@ def test_world_model_loss_decreases_on_a_fixed_batch():
         up, o = tx.update(grads, o, p)
         return optax.apply_updates(p, up), o
 
-    first = float(loss_fn(params))
-    for _ in range(200):
+    curve = [float(loss_fn(params))]
+    for i in range(steps):
         params, opt = step(params, opt)
-    assert float(loss_fn(params)) < 0.5 * first
+        if (i + 1) % every == 0:
+            curve.append(float(loss_fn(params)))
+    return np.asarray(curve)
+
+
+def test_world_model_loss_decreases_on_a_fixed_batch():
+    curve = _world_model_loss_curve(S.WorldModel(7), seed=0)
+    assert curve[-1] < 0.5 * curve[0]
+
+
+def test_bfloat16_matmuls_keep_the_loss_curve_within_seed_noise():
+    """--matmul-dtype bfloat16 reaches all three networks, which then compute in bfloat16 (their
+    outputs differ from float32's) but return float32, and the world model's loss curve from one
+    init stays within the spread that the init seed alone gives in float32."""
+    networks = S.make_networks(S.Args(matmul_dtype="bfloat16"), 7, 3)
+    assert [n.dtype for n in networks] == [jnp.bfloat16] * 3
+    assert [n.dtype for n in S.make_networks(S.Args(), 7, 3)] == [jnp.float32] * 3
+    model, f32_model = networks[2], S.WorldModel(7)
+    obs, act = jnp.full((7,), 0.3), jnp.full((3,), -0.2)
+    params = f32_model.init(jax.random.PRNGKey(0), obs, act)
+    out, f32_out = model.apply(params, obs, act), f32_model.apply(params, obs, act)
+    assert out.dtype == jnp.float32 and 0 < float(jnp.max(jnp.abs(out - f32_out))) < 0.05
+
+    f32 = np.stack([_world_model_loss_curve(f32_model, seed) for seed in (0, 1, 2)])
+    bf16 = _world_model_loss_curve(model, seed=0)
+    spread = f32.max(0) - f32.min(0)
+    assert bf16[-1] < 0.5 * bf16[0]
+    np.testing.assert_array_less(np.abs(bf16 - f32[0]), spread + 1e-6)
 
 
 def test_curiosity_reward_by_hand():
@@ -523,6 +551,40 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
         _final_state(part, learner)
     with pytest.raises(SystemExit, match="damaged"):
         S.main(["--resume", part])
+
+
+def test_seed_one_of_two_learns_as_it_alone_and_each_seed_resumes_alone(tiny, runs, tmp_path):
+    """--num-seeds 2: one run directory and bank per seed, each a one-seed config. Seed 1 of the
+    pair collects and learns what seed 1 alone does (`runs`' full run; to rounding, see
+    assert_same_seed), seed 2 something else; a pair stopped at iteration 2 and resumed seed by
+    seed ends where seed 1 alone does."""
+    args, env, learner = tiny
+    full, _, _ = runs
+    pair = S.train(tiny_args(tmp_path, exp_name="pair", num_seeds=2, max_iterations=4), progress=False)
+    second = pair.replace("__pair__1__", "__pair__2__")
+    assert S.parse_args(["--resume", second]).seed == 2 and S.parse_args(["--resume", pair]).num_seeds == 1
+    # The learner's floats, the labels the model gives, and MJX's solver quantities (accelerations,
+    # constraint forces: they amplify rounding in the actions to ~1e-3 relative) may differ; the
+    # observations, positions and velocities stay close.
+    learner_floats = ("_params", "_opt", ".duals", "err_mean", "policy_replay", "pipeline_state")
+    (a, host_a), (c, host_c), (d, host_d) = (_final_state(r, learner) for r in (full, pair, second))
+    drop = lambda h: {k: v for k, v in h.items() if k != "wall_time"}  # noqa: E731
+    assert drop(host_c) == drop(host_a) and host_c["iteration"] == 4
+    assert_same_seed(a, c, skip_floats_under=learner_floats, rtol=1e-3)
+    for field in ("qpos", "qvel"):
+        np.testing.assert_allclose(getattr(c.env_state.pipeline_state, field), getattr(a.env_state.pipeline_state, field),
+                                   rtol=1e-3, atol=1e-5, err_msg=field)
+    assert not np.allclose(np.asarray(d.model_replay.data["action"]), np.asarray(c.model_replay.data["action"]))
+    bank_a, bank_c = (S.load_bank(os.path.join(r, "bank")) for r in (full, pair))
+    np.testing.assert_array_equal(bank_c.episodes, bank_a.episodes)
+    assert len(S.load_bank(os.path.join(second, "bank"))) == host_d["bank_count"]
+
+    half = S.train(tiny_args(tmp_path, exp_name="half", num_seeds=2, max_iterations=2), progress=False)
+    for run_dir in (half, half.replace("__half__1__", "__half__2__")):
+        S.train(S.parse_args(["--resume", run_dir, "--max-iterations", "4"]), progress=False)
+    b, host_b = _final_state(half, learner)
+    assert drop(host_b) == drop(host_a)
+    assert_same_seed(a, b, skip_floats_under=learner_floats, rtol=1e-3)
 
 
 def test_evaluate_films_a_snapshot(tiny, runs, offscreen_gl):
