@@ -6,7 +6,7 @@ Behaviour", Fig 5; Wulfmeier et al. 2019, "Regularized Hierarchical Policy Optim
     python rhpo_mjx.py --phase none                                            # no-skill baseline
     python rhpo_mjx.py --bank runs/jaco__selmo__1__1700000000 --num-seeds 5    # seeds 1-5 in one process
     python rhpo_mjx.py --resume runs/jaco__rhpo_mid__1__1700000001            # continue exactly
-    python common.py plot-curves --out fig5.png mid=runs/a,runs/b none=runs/c sacx=runs/d
+    python -m common plot-curves --out fig5.png mid=runs/a,runs/b none=runs/c sacx=runs/d
 
 Policy (a mixture of K + 1 diagonal Gaussians under a state-dependent categorical):
     pi(a|s) = sum_c w_c(s) N(a; mu_c(s), sigma_c(s)),   w(s) = softmax(high_level(s))
@@ -45,7 +45,7 @@ One jitted `iteration`: T-step collection in all envs, FIFO insert, K learner st
 (K = num_envs * samples_per_insert / batch_size); state donated. With --num-seeds S the learners are
 vmapped over seeds and the S * num_envs envs step as one batch. TensorBoard always, W&B with --track,
 tqdm with env steps/s, updates/s and ETA, learning-curve CSV (common.LEARNING_CURVE_CSV) in the run
-directory, checkpoints of the full state (replay, envs, RNG) that resume exactly (common.py's, as the
+directory, checkpoints of the full state (replay, envs, RNG) that resume exactly (common/'s, as the
 snapshot bank it reads).
 """
 

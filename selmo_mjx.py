@@ -16,7 +16,7 @@ Data flow, all on the accelerator, one jitted function per iteration (`make_lear
 Top to bottom: Args; networks; losses (the world model and its curiosity reward, MPO, Retrace);
 the two replays and their sample caps; the jitted iteration; the data-parallel layer around it
 (skip it for one device); the training loop. The snapshot bank, checkpoints, evaluation, plots and
-videos are common.py's. Choices the paper leaves open: README.md, "Choices and deviations".
+videos are common/'s. Choices the paper leaves open: README.md, "Choices and deviations".
 """
 
 from __future__ import annotations

@@ -18,7 +18,8 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from common import exponential_smooth, read_scalars  # noqa: E402
+from common import exponential_smooth  # noqa: E402
+from tb_scalars import read_scalars  # noqa: E402  (this folder is on sys.path when a script here runs)
 
 LIFT = 5.0  # the bar: smoothed lift_red of the snapshots >= 5 (steps with the cube held up)
 

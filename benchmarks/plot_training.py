@@ -17,7 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import tyro  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from common import read_scalars  # noqa: E402
+from tb_scalars import read_scalars  # noqa: E402  (this folder is on sys.path when a script here runs)
 
 
 @dataclasses.dataclass

@@ -125,7 +125,7 @@ fig5() {
   done
   rm -f "$stamp"
   mkdir -p "$FIG_DIR"
-  $PYTHON common.py plot-curves --out "$FIG_DIR/fig5.png" "${groups[@]}"
+  $PYTHON -m common plot-curves --out "$FIG_DIR/fig5.png" "${groups[@]}"
 }
 
 bench() {

@@ -1,6 +1,6 @@
-"""Behaviour descriptors, novelty, phases, farthest-point sampling and the behaviour map (common.py),
-on a toy env whose descriptors can be written down by hand and on planted synthetic descriptors.
-No MJX here: everything runs in seconds (the OP3 check of the descriptors is in test_common.py,
+"""Behaviour descriptors, novelty, phases, farthest-point sampling and the behaviour map
+(common/behaviour.py, common/plots.py), on a toy env whose descriptors can be written down by hand
+and on planted synthetic descriptors. No MJX here: everything runs in seconds (the OP3 check of the descriptors is in test_common.py,
 which shares its compiled evaluator)."""
 
 import os

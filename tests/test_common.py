@@ -1,4 +1,4 @@
-"""common.py: bank evaluation (OP3 and a hand-checkable toy env), smoothing, timeline and learning
+"""common/: bank evaluation (OP3 and a hand-checkable toy env), smoothing, timeline and learning
 curve files and plots, videos, atomic writes, the plot CLI.
 
 OP3 jit compiles dominate the runtime (35-90 s each on a busy 2-core CPU), so the OP3 tests share
@@ -20,6 +20,7 @@ import pytest
 from brax.envs.base import State
 
 import common
+from benchmarks.tb_scalars import read_scalars
 import envs
 
 NUM_ROLLOUTS = 4
@@ -581,17 +582,17 @@ def test_flush_writer_puts_everything_on_disk_and_writers_never_share_a_file(tmp
     for step in range(1, 40):
         writer.add_scalar("x", float(step), step)
     writer = common.flush_writer(writer)  # what a kill now would leave on disk:
-    assert common.read_scalars(tmp_path)["x"]["steps"] == list(range(1, 40))
+    assert read_scalars(tmp_path)["x"]["steps"] == list(range(1, 40))
     writer.add_scalar("x", 40.0, 40)
     other = common.summary_writer(str(tmp_path))  # a resume in the same second
     other.add_scalar("x", 41.0, 41)
     writer.close()
     other.close()
-    assert len(os.listdir(tmp_path)) == 3 and common.read_scalars(tmp_path)["x"]["steps"] == list(range(1, 42))
+    assert len(os.listdir(tmp_path)) == 3 and read_scalars(tmp_path)["x"]["steps"] == list(range(1, 42))
     # a kill can cut the last record of an event file short; it is skipped, as TensorBoard does
     last = max((tmp_path / f for f in os.listdir(tmp_path)), key=os.path.getmtime)
     os.truncate(last, os.path.getsize(last) - 3)
-    assert common.read_scalars(tmp_path)["x"]["steps"][-1] in (40, 41)
+    assert read_scalars(tmp_path)["x"]["steps"][-1] in (40, 41)
 
 
 def test_start_wandb_resumes_the_same_wandb_run(monkeypatch):

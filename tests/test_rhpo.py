@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import common
+from benchmarks.tb_scalars import read_scalars
 import rhpo_mjx as rh
 import selmo_mjx
 from same_seed import assert_same_seed
@@ -407,7 +408,7 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(al
     assert e.value.code == 130 and sum(line.startswith("SIGINT: the run stops after the iteration in flight") for line in err) == 1
     assert err[-1] == f"rhpo_mjx.py: stopped by SIGINT at iteration 3, with its checkpoint; continue with: python rhpo_mjx.py --resume {run}"
     (a, host_a), _ = _final_state(alone)
-    every_step = [t for t, v in common.read_scalars(alone).items() if v["steps"] == [8, 16, 24, 32]]
+    every_step = [t for t, v in read_scalars(alone).items() if v["steps"] == [8, 16, 24, 32]]
     assert "charts/episodes" in every_step
     for d in (run, killed):
         rh.train(rh.parse_args(["--resume", d]), progress=False)
@@ -415,7 +416,7 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(al
         assert host_b["iteration"] == 4
         for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-        curves = common.read_scalars(d)
+        curves = read_scalars(d)
         assert {t: curves[t]["steps"] for t in every_step} == {t: [8, 16, 24, 32] for t in every_step}, d
 
 

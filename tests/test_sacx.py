@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 import common
+from benchmarks.tb_scalars import read_scalars
 import sacx_mjx as sx
 from same_seed import assert_same_seed
 
@@ -287,7 +288,7 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(tm
     assert e.value.code == 143 and sum(line.startswith("SIGTERM: the run stops after the iteration in flight") for line in err) == 1
     assert err[-1] == f"sacx_mjx.py: stopped by SIGTERM at iteration 3, with its checkpoint; continue with: python sacx_mjx.py --resume {run}"
     a, _ = _state(alone)
-    every_step = [t for t, v in common.read_scalars(alone).items() if v["steps"] == [10, 20, 30, 40]]
+    every_step = [t for t, v in read_scalars(alone).items() if v["steps"] == [10, 20, 30, 40]]
     assert "perf/env_steps_per_s" in every_step
     for d in (run, killed):
         sx.train(sx.parse_args(["--resume", d]))
@@ -295,7 +296,7 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(tm
         assert meta["iteration"] == 4
         for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-        curves = common.read_scalars(d)
+        curves = read_scalars(d)
         assert {t: curves[t]["steps"] for t in every_step} == {t: [10, 20, 30, 40] for t in every_step}, d
 
 

@@ -24,6 +24,7 @@ import optax
 import pytest
 
 import common
+from benchmarks.tb_scalars import read_scalars
 import selmo_mjx as S
 from same_seed import assert_same_seed
 
@@ -503,7 +504,7 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
     full, part, _ = runs
 
     # Smoke: checkpoint, TensorBoard scalars, a bank whose snapshots run under vmap.
-    tags = set(common.read_scalars(full))
+    tags = set(read_scalars(full))
     for tag in ("losses/model_loss", "losses/critic_loss", "curiosity/reward_mean", "mpo/temperature",
                 "charts/episodes", "charts/episode_length", "perf/env_steps_per_s",
                 "perf/model_updates_per_s", "perf/policy_updates_per_s",
@@ -709,7 +710,7 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(ti
     assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["2", "3"]
 
     ts_full, meta_full = _final_state(full, learner)
-    steps_full = {t: v["steps"] for t, v in common.read_scalars(full).items()}
+    steps_full = {t: v["steps"] for t, v in read_scalars(full).items()}
     every_iteration = [t for t, steps in steps_full.items() if steps == [1, 2, 3, 4]]
     assert "charts/episodes" in every_iteration and "losses/model_loss" in every_iteration
     for d in (run, killed):
@@ -720,7 +721,7 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(ti
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         np.testing.assert_array_equal(S.load_bank(os.path.join(d, "bank")).episodes,
                                       S.load_bank(os.path.join(full, "bank")).episodes)
-        curves = common.read_scalars(d)
+        curves = read_scalars(d)
         assert {t: curves[t]["steps"] for t in every_iteration} == {t: [1, 2, 3, 4] for t in every_iteration}, d
     # --max-iterations 4, given to neither resume, held: a resume at it has nothing to do
     S.train(S.parse_args(["--resume", run]), progress=False)
@@ -896,7 +897,7 @@ def test_capture_video_without_the_mp4_writer_fails_before_training(tmp_path, mo
 
 
 def test_capture_video_without_offscreen_gl_fails_before_training(tmp_path, monkeypatch):
-    monkeypatch.setattr(common, "offscreen_gl_problem", lambda backend=None: "offscreen rendering is unavailable: X")
+    monkeypatch.setattr(common.video, "offscreen_gl_problem", lambda backend=None: "offscreen rendering is unavailable: X")
     with pytest.raises(SystemExit, match="--capture-video: offscreen rendering is unavailable"):
         S.main(["--capture-video", "--run-root", str(tmp_path)])
     assert os.listdir(tmp_path) == []
@@ -915,7 +916,7 @@ def test_jaco_smoke_run_with_interleaved_learner_steps(tmp_path):
     assert acts.shape == (len(bank), 2, 9)
     with pytest.raises(common.BankError, match="not 'op3'"):
         S.load_bank(os.path.join(run, "bank"), expected_env="op3")
-    scalars = common.read_scalars(run)
+    scalars = read_scalars(run)
     assert "task/lift_red_return" in scalars
     assert scalars["perf/model_updates"]["values"] == [0, 2, 2] and scalars["perf/policy_updates"]["values"] == [0, 3, 3]
     assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["2", "3"]  # every 2 + the end

@@ -1,0 +1,250 @@
+"""The command line of the three scripts: flags, the run's config.json, resume, and how a command ends.
+
+    parse_args(Args, argv, script, resumable) -> Args      tyro; with --resume RUN, RUN's config.json
+                                                           gives the defaults (`resumable` flags given win)
+    write_run_config(run_dir, args) / read_run_config(...) the flags of a run, checked field by field
+    run_command(script, run)                               bad input, damaged files, a full disk or a
+                                                           stop signal end it with one line
+
+Data flow of a resume: the command line's `--resume RUN` -> RUN/config.json (`config_args` checks
+each value against its field's type) -> the Args a resume runs, with the flags a resume may change
+taken from the command line; any other flag given is named on stderr as ignored. Every refusal is
+one ValueError line that names its file and says what to do; `run_command` prints it as
+`SCRIPT: error: ...` and exits with status 1.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import errno
+import json
+import os
+import sys
+from typing import Any, Callable, Iterable, Literal, Mapping, Sequence
+
+import tyro
+
+from common.io import atomic_write_text
+
+
+def check_flags(args: Any, positive: Sequence[str] = (), non_negative: Sequence[str] = (),
+                unit_interval: Sequence[str] = ()) -> None:
+    """A one-line ValueError naming the first flag of `args` outside its range."""
+    for names, ok, what in ((positive, lambda v: v > 0, "be positive"), (non_negative, lambda v: v >= 0, "be >= 0"),
+                            (unit_interval, lambda v: 0 <= v <= 1, "lie in [0, 1]")):
+        for name in names:
+            if not ok(getattr(args, name)):
+                raise ValueError(f"--{name.replace('_', '-')} must {what}, got {getattr(args, name)}")
+
+
+def flag(field: str) -> str:
+    """The command-line flag of an Args field: `num_envs` -> `--num-envs`."""
+    return "--" + field.replace("_", "-")
+
+
+def flag_text(field: str, value: Any) -> str:
+    """How the flag of `field` set to `value` is written on a command line."""
+    if isinstance(value, bool):
+        return flag(field if value else f"no_{field}")
+    if isinstance(value, (tuple, list)):
+        return f"{flag(field)} {' '.join(map(str, value))}".rstrip()
+    return f"{flag(field)} {value}"
+
+
+def ignored_flags(args: Any, fields: Iterable[str], why: str) -> list[str]:
+    """One line for each of `fields` that `args` sets away from its default, which the run ignores
+    (`why` says why): a flag the user gave that changes nothing must not look as if it did."""
+    default = type(args)()
+    return [f"{flag_text(f, getattr(args, f))} is ignored: {why}" for f in fields if getattr(args, f) != getattr(default, f)]
+
+
+def check_run_root(run_root: str) -> None:
+    """A one-line ValueError unless run directories can be made in `run_root` (made if missing):
+    checked before anything is built, so that an unusable folder is not found minutes later."""
+    path = os.path.abspath(run_root)
+    while not os.path.exists(path):
+        path = os.path.dirname(path)
+    if not os.path.isdir(path):
+        raise ValueError(f"--run-root {run_root} cannot hold run directories: {path} is not a folder; "
+                         "pass a folder (one that does not exist yet is made)")
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f"--run-root {run_root} cannot hold run directories: {path} is not writable; "
+                         "pass a folder you can write to")
+
+
+CONFIG_JSON = "config.json"
+"""The flags a run was started with, in its run directory; what --resume continues with."""
+
+
+def _type_name(hint: Any) -> str:
+    return hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")
+
+
+def _typed(value: Any, hint: Any) -> Any:
+    """`value` (read from JSON) as a value of the type `hint`, JSON lists as tuples; a TypeError if
+    it is not one. Covers the types Args fields use: bool, int, float, str, Optional, Literal, tuples."""
+    import types
+    import typing
+
+    origin, params = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in params:
+            return None
+        for p in params:
+            with contextlib.suppress(TypeError):
+                if p is not type(None):
+                    return _typed(value, p)
+    elif origin is Literal:
+        if value in params:
+            return value
+    elif origin is tuple and isinstance(value, (list, tuple)):
+        if len(params) == 2 and params[1] is Ellipsis:
+            return tuple(_typed(v, params[0]) for v in value)
+        if len(value) == len(params):
+            return tuple(_typed(v, p) for v, p in zip(value, params))
+    elif hint is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    elif hint in (bool, int, str) and type(value) is hint:
+        return value
+    raise TypeError(f"not {_type_name(hint)}")
+
+
+def config_args(cls: type, config: Mapping[str, Any], where: str, script: str) -> Any:
+    """`cls(**config)`, each value checked against its field's type; a one-line ValueError naming
+    `where` (the file it came from) for a key that `cls` lacks or a value of the wrong type."""
+    import typing
+
+    types_of = typing.get_type_hints(cls)
+    hints = {f.name: types_of[f.name] for f in dataclasses.fields(cls)}
+    unknown = sorted(set(config) - set(hints))
+    if unknown:
+        raise ValueError(f"{where} was not written by {script}: it sets {', '.join(unknown[:4])}"
+                         f"{' and more' if len(unknown) > 4 else ''}, which {script} does not know; "
+                         "use the script that wrote it")
+    values = {}
+    for name, value in config.items():
+        try:
+            values[name] = _typed(value, hints[name])
+        except TypeError:
+            raise ValueError(f"{where} is damaged: {name} is {value!r}, not of type {_type_name(hints[name])}; correct it "
+                             "(the run logged its flags to TensorBoard as text) or start a new run") from None
+    return cls(**values)
+
+
+def read_run_config(run_dir: str, cls: type, script: str, upgrade: Callable[[dict], dict] = dict) -> Any:
+    """The `cls` that `run_dir`/CONFIG_JSON holds (`config_args`), after `upgrade` has filled in
+    what older runs lack; one-line ValueErrors that name the file and what to do."""
+    path = os.path.join(run_dir, CONFIG_JSON)
+    if not os.path.isfile(path):
+        raise ValueError(f"{run_dir} has no {CONFIG_JSON}: pass a run directory that {script} wrote")
+    try:
+        with open(path) as f:
+            config = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path} is damaged ({type(e).__name__}: {e}); restore it from a copy (the run logged its "
+                         "flags to TensorBoard as text) or start a new run") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{path} is damaged (a JSON {type(config).__name__}, not the run's flags); restore it from a "
+                         "copy (the run logged its flags to TensorBoard as text) or start a new run")
+    return config_args(cls, upgrade(config), path, script)
+
+
+def write_run_config(run_dir: str, args: Any) -> None:
+    """`args` as `run_dir`/CONFIG_JSON (atomic; `resume` left out): what the run is, and what a
+    later resume continues with, the flags that an earlier resume changed included."""
+    config = dataclasses.asdict(dataclasses.replace(args, resume=None))
+    atomic_write_text(os.path.join(run_dir, CONFIG_JSON), json.dumps(config, indent=2))
+
+
+def resumed_args(args: Any, script: str, resumable: Sequence[str], upgrade: Callable[[dict], dict] = dict) -> Any:
+    """What a resume of `args.resume` runs: its CONFIG_JSON (`read_run_config`), with the
+    `resumable` fields of `args`."""
+    saved = read_run_config(args.resume, type(args), script, upgrade)
+    return dataclasses.replace(saved, resume=args.resume, **{k: getattr(args, k) for k in resumable})
+
+
+def parse_args(cls: type, argv: Sequence[str] | None, script: str, resumable: Sequence[str],
+               upgrade: Callable[[dict], dict] = dict) -> Any:
+    """The `cls` of a command line (tyro; `argv` None: sys.argv). With `--resume RUN` the run's
+    CONFIG_JSON gives the defaults: a flag not given keeps the run's value, and a flag given, even
+    at its default value, replaces it where it is in `resumable`; any other flag given is ignored,
+    with one line on stderr that says so."""
+    args = tyro.cli(cls, args=argv)
+    if args.resume is None:
+        return args
+    saved = read_run_config(args.resume, cls, script, upgrade)
+    given = tyro.cli(cls, args=argv, default=dataclasses.replace(saved, resume=args.resume))
+    kept = {}
+    for f in dataclasses.fields(cls):
+        value, old = getattr(given, f.name), getattr(saved, f.name)
+        if f.name not in (*resumable, "resume") and value != old:
+            print(f"{script}: {flag_text(f.name, value)} is ignored: {args.resume} continues with its own "
+                  f"{flag_text(f.name, old)} ({flag('resume')} in --help lists the flags a resume may change)",
+                  file=sys.stderr)
+            kept[f.name] = old
+    return dataclasses.replace(given, **kept)
+
+
+def check_seeds_and_replay(args: Any) -> None:
+    """The checks rhpo_mjx and sacx_mjx share (their Args name these fields alike)."""
+    if args.batch_size > args.replay_size or args.num_envs > args.replay_size:
+        raise ValueError(f"--batch-size {args.batch_size} and --num-envs {args.num_envs} must not exceed "
+                         f"--replay-size {args.replay_size}")
+    if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
+        raise ValueError("--track logs one W&B run per process: use --num-seeds 1 with --track "
+                         "(TensorBoard gets every seed's logs either way)")
+    if args.track:
+        require_wandb()
+
+
+def require_wandb() -> None:
+    """Refuse --track before a run directory exists where W&B is not installed (an optional extra)."""
+    try:
+        import wandb  # noqa: F401
+    except ImportError:
+        raise ValueError("--track needs the wandb package: pip install -e \".[track]\" (or leave --track off; "
+                         "TensorBoard logs are written either way)") from None
+
+
+
+class Stopped(Exception):
+    """A run stopped by SIGINT or SIGTERM once its checkpoint was written (`stop_on_signals`); the
+    command exits with 128 + `signum` (130, 143), as a shell reports a process the signal killed."""
+
+    def __init__(self, signum: int, iteration: int, resume_command: str):
+        import signal
+
+        super().__init__(f"stopped by {signal.Signals(signum).name} at iteration {iteration}, with its checkpoint; "
+                         f"continue with: {resume_command}")
+        self.signum = signum
+
+
+
+def os_error_text(e: OSError) -> str:
+    """One line for a failed write or read: what, where, and what to do."""
+    where = f" ({e.filename})" if e.filename else ""
+    if e.errno == errno.ENOSPC:
+        return (f"{e.strerror}{where}: free space on that disk; a run continues from its last checkpoint with "
+                "--resume RUN (the checkpoints written so far are intact)")
+    return f"{e.strerror or e}{where}"
+
+
+def run_command(script: str, run: Callable[[], Any]) -> Any:
+    """`run()` (a training or evaluation), ending the way a command line should: bad input and
+    damaged files (ValueError, KeyError) and failed writes (OSError: a full disk) as one line
+    `SCRIPT: error: ...` and exit status 1; a signal's stop (`Stopped`) as its one line and exit
+    status 128 + signal; a Ctrl-C outside training as one line and exit status 130, at once (the
+    computation in flight would otherwise hold the exit for minutes on a CPU)."""
+    try:
+        return run()
+    except Stopped as e:
+        print(f"{script}: {e}", file=sys.stderr)
+        raise SystemExit(128 + e.signum) from None
+    except (ValueError, KeyError) as e:
+        raise SystemExit(f"{script}: error: {e}") from None
+    except OSError as e:
+        raise SystemExit(f"{script}: error: {os_error_text(e)}") from None
+    except KeyboardInterrupt:
+        print(f"{script}: interrupted (Ctrl-C); the checkpoints written so far are intact", file=sys.stderr, flush=True)
+        os._exit(130)
