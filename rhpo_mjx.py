@@ -3,55 +3,25 @@ Behaviour", Fig 5; Wulfmeier et al. 2019, "Regularized Hierarchical Policy Optim
 
     python rhpo_mjx.py --bank runs/jaco__selmo__1__1700000000 --phase mid      # 5 mid snapshots
     python rhpo_mjx.py --bank runs/jaco__selmo__1__1700000000 --phase auto     # 5 distinct behaviours
-    python rhpo_mjx.py --phase none                                            # no-skill baseline
-    python rhpo_mjx.py --bank runs/jaco__selmo__1__1700000000 --num-seeds 5    # seeds 1-5 in one process
-    python rhpo_mjx.py --resume runs/jaco__rhpo_mid__1__1700000001            # continue exactly
-    python -m common plot-curves --out fig5.png mid=runs/a,runs/b none=runs/c sacx=runs/d
+    python rhpo_mjx.py --phase none --num-seeds 5                              # no skills, seeds 1-5
 
-Policy (a mixture of K + 1 diagonal Gaussians under a state-dependent categorical):
-    pi(a|s) = sum_c w_c(s) N(a; mu_c(s), sigma_c(s)),   w(s) = softmax(high_level(s))
-    log pi(a|s) = logsumexp_c [log w_c(s) + log N(a; mu_c(s), sigma_c(s))]
-  component 0      : the task component, SelMo's policy architecture, randomly initialised, trained;
-  components 1..K  : K = --num-skills frozen snapshots drawn (seeded) from a SelMo bank interval,
-                     or with `--phase auto` the K that cover the bank's behaviour space;
-                     their parameters live in `TrainState.frozen`, are never an argument of a
-                     gradient nor part of an optimiser state, and their outputs pass stop_gradient.
-  high level       : its own MLP on the observation -> K + 1 logits (near uniform at init).
-  `--phase none` gives K = 0, i.e. plain (decoupled) MPO with one Gaussian.
+The policy is a mixture pi(a|s) = sum_c w_c(s) N(a; mu_c(s), sigma_c(s)) under a high-level
+categorical w(s). Component 0 is trained (SelMo's policy architecture); components 1..K are K =
+--num-skills frozen bank snapshots (`load_skills`: drawn from a phase's interval, or with --phase
+auto the K that cover the behaviour map), held in `TrainState.frozen`, outside every gradient.
+--phase none leaves component 0 alone: plain MPO with one Gaussian.
 
-Learning (off-policy, one FIFO replay of T-step trajectories, every trajectory sampled <= 32 times):
-  critic : Q(s, a), [tanh(input), 512, elu, 512, elu, 256, 1], Retrace targets (Munos et al. 2016)
-           with target networks, c_t = lambda min(1, pi_target(a_t|s_t) / mu(a_t|s_t)) where mu is
-           the behaviour MIXTURE log-prob stored at acting time; V(s') = mean of Q_target over 20
-           actions from the target mixture; terminations do not bootstrap, time-limit truncations
-           bootstrap from V of the true last observation; the trace is cut at episode ends.
-  E-step : 20 actions per state from the TARGET mixture, weights q_ij = softmax_j(Q_target / eta),
-           eta a temperature dual with KL bound epsilon (acme); MO-MPO action penalty (acme default).
-  M-step : weighted maximum likelihood of the MIXTURE, decoupled like acme's Gaussian MPO: each
-           parameter group is fitted with the others held at their target values,
-             L_cat  = -E q log pi(a | online w,  target mu_0, target sigma_0)   s.t. KL_cat  <= eps_cat
-             L_mean = -E q log pi(a | target w,  online mu_0, target sigma_0)   s.t. KL_mean <= eps_mean
-             L_std  = -E q log pi(a | target w,  target mu_0, online sigma_0)   s.t. KL_std  <= eps_std
-           (frozen components identical in all three), with the RHPO trust regions as Lagrange duals:
-           KL_cat = KL(w_target(s) || w_online(s)) on the categorical (its own bound, Wulfmeier et al.)
-           and per-dimension Gaussian KLs of the trainable component's mean and stddev (the frozen
-           components' KLs are identically 0). With K = 0, L_cat vanishes and this is acme's MPO.
-
-Choices: eps_cat = 1e-4 (why: `rhpo_policy_loss`); evaluation runs the most likely component's mean
-(`deterministic_action`); trainable component at index 0. The Gaussian math, Retrace and the MPO
-pieces are a copy of selmo_mjx.py's (tests/test_mpo_copies.py keeps them equal).
-
-One jitted `iteration`: T-step collection in all envs, FIFO insert, K learner steps in a lax.scan
-(K = num_envs * samples_per_insert / batch_size); state donated. With --num-seeds S the learners are
-vmapped over seeds and the S * num_envs envs step as one batch. TensorBoard always, W&B with --track,
-tqdm with env steps/s, updates/s and ETA, learning-curve CSV (common.LEARNING_CURVE_CSV) in the run
-directory, checkpoints of the full state (replay, envs, RNG) that resume exactly (common/'s, as the
-snapshot bank it reads).
+One jitted `iteration` (state donated, vmapped over --num-seeds) collects T steps in all envs with
+the mixture (its log-prob stored as the behaviour mu), inserts them into one FIFO replay, and runs K
+learner steps in a lax.scan (`make_learner_step`): Retrace targets from the target networks, the
+E-step on 20 target-mixture actions per state, and acme's decoupled M-step over the mixture with a
+KL bound on the categorical (`rhpo_policy_loss`). The MPO, Retrace and Gaussian pieces copy
+selmo_mjx.py's (tests/test_mpo_copies.py keeps them equal). Evaluations write the learning-curve
+CSV that Fig 5 plots (`common.evaluate_policies`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
@@ -68,24 +38,15 @@ import common
 # Config
 # =============================================================================================
 @dataclasses.dataclass
-class Args:
-    # -- experiment --
+class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the three scripts share, then RHPO's
     exp_name: Optional[str] = None
     """Name of the experiment, part of the run directory; None = f"rhpo_{phase}"."""
-    seed: int = 1
-    """Seed of networks, env resets, sampling, and (unless --skill-seed) the snapshot draw."""
-    num_seeds: int = 1
-    """Train seeds seed .. seed+num_seeds-1 side by side in one process, one run directory each (README, "seeds")."""
-    run_root: str = "runs"
-    """Folder of the run directories runs/{env}__{exp_name}__{seed}__{int(time)}."""
-    track: bool = False
-    """Also log to Weights & Biases (TensorBoard is always written)."""
-    wandb_project_name: str = "selmo-mjx"
-    """W&B project."""
-    wandb_entity: Optional[str] = None
-    """W&B entity (team)."""
     resume: Optional[str] = None
     """Run directory to continue exactly, with its own config; of the flags given, only --total-env-steps, --checkpoint-every(-s), --track and --wandb-* change it."""
+    checkpoint_every: int = 25
+    """Iterations between full-state checkpoints (0: only at the end)."""
+    num_seeds: int = 1
+    """Train seeds seed .. seed+num_seeds-1 side by side in one process, one run directory each (README, "seeds")."""
 
     # -- skills --
     bank: Optional[str] = None
@@ -181,25 +142,18 @@ class Args:
     target_update_period: int = 100
     """Learner steps between hard target-network copies (acme: 100)."""
 
-    # -- evaluation, saving --
-    eval_every: int = 4
-    """Iterations between evaluations (~2e5 env steps, SAC-X's spacing); also after the first and the last."""
-    eval_rollouts: int = 20
-    """Full episodes per evaluation (paper protocol: 20)."""
+    # -- evaluation --
+    eval_every: int = 200_000
+    """Env steps between evaluations, at each multiple (SAC-X's spacing; about 4 iterations at 1024 envs x 50 steps); also after the first and the last iteration."""
     eval_policy: Literal["argmax_component", "mixture_mean"] = "argmax_component"
     """Evaluation action: the mean of the most likely component, or the mixture mean (`deterministic_action`)."""
-    checkpoint_every: int = 25
-    """Iterations between full-state checkpoints (0: only at the end)."""
-    checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
-    """Also checkpoint once this many seconds have passed since the last one (0: by iterations only)."""
 
 
-RUN_LENGTH_FLAGS = ("total_env_steps", "checkpoint_every", "checkpoint_every_s", "track")
 # What --resume takes from the command line; every other flag keeps the run's value.
-RESUMABLE = RUN_LENGTH_FLAGS + ("wandb_project_name", "wandb_entity")
+RESUMABLE = ("total_env_steps", *common.RUN_FLAGS)
 # Fields that change nothing a jitted function computes (run bookkeeping, skill choice).
-_NOT_COMPUTATION = set(RESUMABLE) | {"exp_name", "seed", "run_root", "resume", "bank", "phase", "early", "mid", "late",
-                                     "skill_seed", "allow_partial_interval", "eval_every", "eval_rollouts"}
+NOT_COMPUTATION = (*common.NOT_COMPUTATION, "total_env_steps", "bank", "phase", "early", "mid", "late", "skill_seed",
+                   "allow_partial_interval", "eval_every", "eval_rollouts")
 # The skill flags each --phase does not read.
 PHASE_IGNORES = {"none": ("bank", "num_skills", "skill_seed", "allow_partial_interval", "early", "mid", "late"),
                  "auto": ("skill_seed", "allow_partial_interval", "early", "mid", "late"),
@@ -215,8 +169,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
 if __name__ == "__main__" and {"-h", "--help"} & set(sys.argv[1:]):
     parse_args()  # prints the help and exits before JAX and MJX load, which takes seconds
 
-# XLA's CPU fusion emitters blow up on kinematic chains (DESIGN.md): importing envs sets XLA's CPU
-# flag where this jaxlib knows it (envs/__init__), which must happen before JAX makes its backend.
+# XLA's CPU fusion emitters make MJX's kinematic chains hundreds of times slower: importing envs sets
+# XLA's CPU flag where this jaxlib knows it (envs/__init__), which must happen before JAX makes its backend.
 import envs  # noqa: E402
 import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
@@ -440,7 +394,7 @@ def clip_duals(duals):
 
 
 def e_step_weights_and_temperature_loss(q_values, epsilon: float, temperature):
-    """Non-parametric E-step: weights softmax(Q / eta) over the N samples ([N, S]) and the
+    """Non-parametric E-step: weights softmax(Q / eta) over the M samples ([M, X]) and the
     temperature dual eta * (epsilon + mean_S log mean_N exp(Q / eta))."""
     tempered = jax.lax.stop_gradient(q_values) / temperature
     weights = jax.lax.stop_gradient(jax.nn.softmax(tempered, axis=0))
@@ -476,7 +430,7 @@ def init_duals(args: Args, act_size: int) -> Duals:
 
 def rhpo_policy_loss(duals: Duals, online_logits, target_logits, o_mean, o_std, t_mean, t_std,
                      skill_means, skill_stds, actions, q_values, args: Args):
-    """RHPO M-step + duals on S states.
+    """RHPO M-step + duals on X states.
 
     The categorical's bound epsilon_categorical (1e-4) is small on purpose: before the critic is
     informative the E-step weights are noise, and a categorical that moves fast collapses onto
@@ -487,8 +441,8 @@ def rhpo_policy_loss(duals: Duals, online_logits, target_logits, o_mean, o_std, 
     learner steps = ~1.6M env steps at 1024 envs (8% of the default run). (A choice; the SelMo
     paper gives no RHPO bounds.)
 
-    logits [S, C]; o_*/t_* the trainable component online/target [S, D]; skill_* the frozen
-    components [S, K, D] or None; actions from the target mixture [N, S, D]; q_values [N, S].
+    logits [X, C]; o_*/t_* the trainable component online/target [X, D]; skill_* the frozen
+    components [X, K, D] or None; actions from the target mixture [M, X, D]; q_values [M, X] (M action samples per state).
     """
     temperature = dual_value(duals.log_temperature)
     weights, loss_temperature = e_step_weights_and_temperature_loss(q_values, args.epsilon, temperature)
@@ -499,14 +453,14 @@ def rhpo_policy_loss(duals: Duals, online_logits, target_logits, o_mean, o_std, 
         weights, loss_temperature = weights + pen_w, loss_temperature + pen_loss
 
     skill_lp = None
-    if skill_means is not None:  # [N, S, K], the same in all three decoupled terms
+    if skill_means is not None:  # [M, X, K], the same in all three decoupled terms
         skill_lp = gaussian_log_prob(actions[:, :, None, :], skill_means[None], skill_stds[None])
 
     def mix_log_prob(logits, mean0, std0):
-        lp = gaussian_log_prob(actions, mean0[None], std0[None])[..., None]  # [N, S, 1]
+        lp = gaussian_log_prob(actions, mean0[None], std0[None])[..., None]  # [M, X, 1]
         if skill_lp is not None:
             lp = jnp.concatenate([lp, skill_lp], axis=-1)
-        return jax.scipy.special.logsumexp(jax.nn.log_softmax(logits, -1)[None] + lp, axis=-1)  # [N, S]
+        return jax.scipy.special.logsumexp(jax.nn.log_softmax(logits, -1)[None] + lp, axis=-1)  # [M, X]
 
     def cross_entropy(log_prob):
         return jnp.mean(-jnp.sum(weights * log_prob, axis=0))
@@ -516,8 +470,8 @@ def rhpo_policy_loss(duals: Duals, online_logits, target_logits, o_mean, o_std, 
     loss_std = cross_entropy(mix_log_prob(target_logits, t_mean, o_std))
 
     log_w_t, log_w_o = jax.nn.log_softmax(target_logits, -1), jax.nn.log_softmax(online_logits, -1)
-    kl_cat = jnp.sum(jnp.exp(log_w_t) * (log_w_t - log_w_o), axis=-1, keepdims=True)  # [S, 1]
-    kl_mean = gaussian_kl(t_mean, t_std, o_mean, t_std)  # [S, D]
+    kl_cat = jnp.sum(jnp.exp(log_w_t) * (log_w_t - log_w_o), axis=-1, keepdims=True)  # [X, 1]
+    kl_mean = gaussian_kl(t_mean, t_std, o_mean, t_std)  # [X, D]
     kl_std = gaussian_kl(t_mean, t_std, t_mean, o_std)
     alpha_cat, alpha_mean, alpha_std = (dual_value(duals.log_alpha_categorical), dual_value(duals.log_alpha_mean),
                                         dual_value(duals.log_alpha_stddev))
@@ -629,14 +583,14 @@ def init_learner_params(args: Args, spec: Spec, nets: Nets, key):
 def make_learner_step(args: Args, spec: Spec, nets: Nets):
     """(TrainState, key) -> (TrainState, (ok, stats)): one RHPO + Retrace update on a replay batch,
     skipped (state unchanged) while the replay holds too few eligible trajectories."""
-    B, T, N = args.batch_size, args.traj_len, args.num_action_samples
+    B, T, M = args.batch_size, args.traj_len, args.num_action_samples  # M action samples per state
     policy_tx, critic_tx, dual_tx = make_optimizers(args)
 
     one_truncation = spec.episode_length >= T  # two time limits are >= episode_length steps apart
 
     def losses(params, critic_params, duals, target_params, target_critic_params, frozen, batch, key):
-        S = B * T
-        action = batch["action"].reshape(S, -1)
+        BT = B * T
+        action = batch["action"].reshape(BT, -1)
         # Target mixture and critic at the E-step's states s_t plus the few next states that
         # are not some s_{t+1} (value_rows): R = T + 2 rows per trajectory, not 2T.
         truncation = batch["done"] * (1.0 - batch["terminal"])
@@ -644,17 +598,17 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         R = states.shape[1]
         rows = states.reshape(B * R, -1)
         t_logits, t_means, t_stds = mixture(nets, target_params, frozen, rows)  # [B R, C(, D)]
-        sampled = mixture_sample(key, jnp.broadcast_to(t_logits, (N,) + t_logits.shape),
-                                 jnp.broadcast_to(t_means, (N,) + t_means.shape),
-                                 jnp.broadcast_to(t_stds, (N,) + t_stds.shape))[0]  # [N, B R, D]
+        sampled = mixture_sample(key, jnp.broadcast_to(t_logits, (M,) + t_logits.shape),
+                                 jnp.broadcast_to(t_means, (M,) + t_means.shape),
+                                 jnp.broadcast_to(t_stds, (M,) + t_stds.shape))[0]  # [M, B R, D]
         rows_n = nets.norm(rows)
-        q_sampled = nets.critic.apply(target_critic_params, jnp.broadcast_to(rows_n, (N,) + rows_n.shape), sampled)
+        q_sampled = nets.critic.apply(target_critic_params, jnp.broadcast_to(rows_n, (M,) + rows_n.shape), sampled)
         v_next = jnp.take_along_axis(jnp.mean(q_sampled, axis=0).reshape(B, R), next_rows, axis=1)
 
         def at_s(x, axis=0):  # the rows of s_0..s_{T-1}: [.., B R, ..] -> [.., B T, ..] along `axis`
             x = x.reshape(x.shape[:axis] + (B, R) + x.shape[axis + 1:])
             x = jax.lax.slice_in_dim(x, 0, T, axis=axis + 1)
-            return x.reshape(x.shape[:axis] + (S,) + x.shape[axis + 2:])
+            return x.reshape(x.shape[:axis] + (BT,) + x.shape[axis + 2:])
 
         t_logits, t_means, t_stds = at_s(t_logits), at_s(t_means), at_s(t_stds)
         sampled, q_improve = at_s(sampled, axis=1), at_s(q_sampled, axis=1)
@@ -723,22 +677,26 @@ def _masked_mean(stats: dict, ok):
     return {k: jnp.sum(jnp.where(ok, v, 0.0)) / n for k, v in stats.items()}
 
 
-def build(args: Args, spec: Spec):
-    """Env and the jitted functions of one computation config (cached: compile once per process)."""
-    key = json.dumps({k: v for k, v in dataclasses.asdict(args).items() if k not in _NOT_COMPUTATION},
-                     sort_keys=True) + repr(spec)
-    if key not in _BUILT:
-        _BUILT[key] = _build(args, spec)
-    return _BUILT[key]
+class Learner(NamedTuple):
+    """The jitted functions of one configuration (`make_learner`)."""
+
+    init: Any  # (keys [S, 2], the seeds' skills [S, K, ...] or None) -> TrainState
+    iteration: Any  # TrainState -> (TrainState, metrics [S]) (state donated)
+    eval_policy: Any  # ({"params", "frozen"}, one obs) -> action: one object, so the evaluator compiles once
+    learner_steps: int  # K per seed and iteration
 
 
-_BUILT: dict = {}
-
-
-def _build(args: Args, spec: Spec):
+@common.cached_per_computation(NOT_COMPUTATION)
+def get_learner(args: Args, spec: Spec):
+    """(env, Learner) of `args` and the skills' `spec`, built once per process for each computation config."""
     env = make_env(args)
     if args.task not in env.task_names:
         raise ValueError(f"unknown task {args.task!r} for env {args.env!r}; its tasks: {env.task_names}")
+    return env, make_learner(args, env, spec)
+
+
+def make_learner(args: Args, env, spec: Spec) -> Learner:
+    """The jitted functions of `args` with the skills of `spec` on `env` (`get_learner` caches them)."""
     train_env = envs.wrap_for_training(env)
     nets = make_nets(args, spec)
     policy_tx, critic_tx, dual_tx = make_optimizers(args)
@@ -774,7 +732,7 @@ def _build(args: Args, spec: Spec):
         step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, T))(k_steps), 0, 1)  # [T, S, 2]
 
         def step(carry, k):
-            env_state, ep_ret, fin = carry
+            env_state, ep_ret, finished = carry
             obs = per_seed(env_state.obs)
             action, comp, logp = jax.vmap(act)(ts.params, ts.frozen, obs, k)
             nxt = train_env.step(env_state, jnp.clip(action.reshape((S * N, -1)), -1.0, 1.0))
@@ -782,18 +740,18 @@ def _build(args: Args, spec: Spec):
             trunc = per_seed(nxt.info["truncation"].astype(jnp.float32))
             reward = per_seed(nxt.metrics[args.task].astype(jnp.float32))
             ep_ret = ep_ret + reward
-            fin = dict(episodes=fin["episodes"] + jnp.sum(done, axis=1),
-                       returns=fin["returns"] + jnp.sum(ep_ret * done, axis=1))
+            finished = dict(episodes=finished["episodes"] + jnp.sum(done, axis=1),
+                       returns=finished["returns"] + jnp.sum(ep_ret * done, axis=1))
             tr = dict(obs=obs, action=action, logp=logp, next_obs=per_seed(nxt.info["obs_before_reset"]),
                       reward=reward, terminal=done * (1.0 - trunc), done=done, component=comp.astype(jnp.int32))
-            return (nxt, ep_ret * (1.0 - done), fin), tr
+            return (nxt, ep_ret * (1.0 - done), finished), tr
 
-        fin0 = dict(episodes=jnp.zeros((S,)), returns=jnp.zeros((S,)))
-        (env_state, ep_ret, fin), traj = jax.lax.scan(step, (ts.env_state, ts.ep_return, fin0), step_keys)
+        finished0 = dict(episodes=jnp.zeros((S,)), returns=jnp.zeros((S,)))
+        (env_state, ep_ret, finished), traj = jax.lax.scan(step, (ts.env_state, ts.ep_return, finished0), step_keys)
         traj = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 2), traj)  # [T, S, N, ...] -> [S, N, T, ...]
-        return ts._replace(env_state=env_state, ep_return=ep_ret, key=key), traj, fin
+        return ts._replace(env_state=env_state, ep_return=ep_ret, key=key), traj, finished
 
-    def learn(ts: TrainState, traj, fin):
+    def learn(ts: TrainState, traj, finished):
         """One seed: FIFO insert of its N trajectories, K learner steps, the iteration's metrics."""
         key, k_learn = jax.random.split(ts.key)
         ts = ts._replace(key=key, replay=replay_insert(ts.replay, traj))
@@ -801,8 +759,8 @@ def _build(args: Args, spec: Spec):
         metrics = _masked_mean(stats, ok)
         metrics.update({
             "perf/learner_updates": jnp.sum(ok),
-            "charts/episodes_this_iter": fin["episodes"],
-            "charts/train_return": fin["returns"] / jnp.maximum(fin["episodes"], 1.0),
+            "charts/episodes_this_iter": finished["episodes"],
+            "charts/train_return": finished["returns"] / jnp.maximum(finished["episodes"], 1.0),
             "charts/step_reward": jnp.mean(traj["reward"]),
             "replay/size": ts.replay.size,
             "replay/eligible": jnp.sum(replay_eligible(ts.replay, args.max_samples_per_traj)),
@@ -813,9 +771,9 @@ def _build(args: Args, spec: Spec):
 
     def iteration(ts: TrainState):
         """Collection in all seeds' envs, then each seed's learner (vmapped); metrics lead with [S]."""
-        ts, traj, fin = collect(ts)
+        ts, traj, finished = collect(ts)
         # The learners never read the envs: vmap them without the flat env batch.
-        learners, metrics = jax.vmap(learn)(ts._replace(env_state=None), traj, fin)
+        learners, metrics = jax.vmap(learn)(ts._replace(env_state=None), traj, finished)
         return learners._replace(env_state=ts.env_state), metrics
 
     def eval_policy(p, obs):
@@ -823,8 +781,7 @@ def _build(args: Args, spec: Spec):
         logits, means, stds = mixture(nets, p["params"], p["frozen"], obs[None])
         return deterministic_action(logits, means, stds, args.eval_policy)[0]
 
-    return dict(env=env, nets=nets, learner_steps=K, init=jax.jit(init),
-                iteration=jax.jit(iteration, donate_argnums=0), eval_policy=eval_policy)
+    return Learner(jax.jit(init), jax.jit(iteration, donate_argnums=0), eval_policy, K)
 
 
 # =============================================================================================
@@ -866,7 +823,7 @@ def phase_interval(args: Args) -> Optional[tuple[int, int]]:
     return tuple(getattr(args, args.phase)) if args.phase in ("early", "mid", "late") else None
 
 
-def select_snapshots(episodes: np.ndarray, interval: tuple[int, int], k: int, seed: int,
+def interval_skill_indices(episodes: np.ndarray, interval: tuple[int, int], k: int, seed: int,
                      allow_partial: bool = False) -> np.ndarray:
     """K distinct bank positions with lo <= episode < hi, drawn uniformly (seeded), sorted.
 
@@ -897,7 +854,7 @@ def auto_skill_indices(episodes: np.ndarray, descriptors: np.ndarray, k: int) ->
 
 
 def bank_behaviour(path: str, bank: common.Bank, args: Args) -> np.ndarray:
-    """[S, 2F] behaviour descriptors of the bank at `path`: the behaviour.csv that selmo_mjx.py's
+    """[snapshots, 2F] behaviour descriptors of the bank at `path`: the behaviour.csv that selmo_mjx.py's
     evaluation wrote beside it, if it holds these snapshots; else evaluated here (common's protocol,
     the SelMo run's seed and rollouts, on this run's env), which says so in one line."""
     csv_path = os.path.join(os.path.dirname(os.path.abspath(path)), common.BEHAVIOUR_CSV)
@@ -949,7 +906,7 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
         idx = auto_skill_indices(bank.episodes, bank_behaviour(path, bank, args), args.num_skills)
     else:
         seed = args.seed if args.skill_seed is None else args.skill_seed
-        idx = select_snapshots(bank.episodes, phase_interval(args), args.num_skills, seed, args.allow_partial_interval)
+        idx = interval_skill_indices(bank.episodes, phase_interval(args), args.num_skills, seed, args.allow_partial_interval)
     params = jax.tree.map(lambda x: np.asarray(x)[idx], bank.params)
     return Skills(params, tuple(int(i) for i in idx), tuple(int(bank.episodes[i]) for i in idx),
                   np.asarray(bank.obs_low, np.float32), np.asarray(bank.obs_high, np.float32),
@@ -1007,8 +964,6 @@ def check_skills(run_dir: str, skills: Skills) -> None:
     """Refuses (one line) to resume `run_dir` with skills other than those its SKILLS_JSON records,
     before anything is built: the bank changed or moved since the run started."""
     path = os.path.join(run_dir, SKILLS_JSON)
-    if not os.path.exists(path):  # a run directory of a version before skills.json: the restore checks
-        return
     try:
         with open(path) as f:
             digest = json.load(f)["digest"]
@@ -1050,8 +1005,6 @@ def train(args: Args, progress: bool = True) -> str:
     come from `args` (`parse_args` gives them the run's values unless a command line sets them).
     SIGINT or SIGTERM stops the run after the iteration in flight, with a checkpoint, and raises
     common.Stopped."""
-    from tqdm import tqdm
-
     resuming = args.resume is not None
     if resuming:  # every check a resume can fail, before anything is built: seconds, not a compile
         args = common.resumed_args(args, "rhpo_mjx.py", RESUMABLE)
@@ -1066,7 +1019,7 @@ def train(args: Args, progress: bool = True) -> str:
             print(f"rhpo_mjx.py: {line}", file=sys.stderr)
     env = make_env(args)  # unknown env / bad override -> ValueError
     # Each seed as a run of its own: its config (what a resume of its directory reads) and skills.
-    seed_args = [dataclasses.replace(args, seed=args.seed + i, num_seeds=1) for i in range(args.num_seeds)]
+    seed_args = common.per_seed(args)
     if args.phase == "auto":  # the same skills for every seed: chosen (maybe evaluating the bank) once
         skills = [load_skills(args, env.observation_size, env.action_size)] * args.num_seeds
     else:
@@ -1074,128 +1027,83 @@ def train(args: Args, progress: bool = True) -> str:
     if resuming:
         check_skills(args.resume, skills[0])
     spec = make_spec(args, env, skills[0])
-    fns = build(args, spec)
-    if resuming:
-        run_dirs = [args.resume]
-    else:
-        stamp = int(time.time())
-        run_dirs = [os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{a.seed}__{stamp}") for a in seed_args]
-        for run_dir in run_dirs:
-            if os.path.exists(run_dir):
-                raise ValueError(f"run directory {run_dir} exists; wait a second or change --exp-name")
-        for run_dir, a, sk in zip(run_dirs, seed_args, skills):
-            os.makedirs(run_dir)
-            common.write_run_config(run_dir, a)
+    env, learner = get_learner(args, spec)
+    run_dirs = [args.resume] if resuming else common.new_run_dirs(args, seed_args)
+    if not resuming:
+        for run_dir, sk in zip(run_dirs, skills):
             common.atomic_write_text(os.path.join(run_dir, SKILLS_JSON), json.dumps(dict(
                 bank=sk.bank_path and os.path.abspath(sk.bank_path), phase=args.phase, interval=phase_interval(args),
                 indices=list(sk.indices), episodes=list(sk.episodes), digest=_tree_digest(sk.params)), indent=2))
-    config = {k: v for k, v in dataclasses.asdict(args).items() if k != "resume"}
 
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
-    ts = fns["init"](keys, stack_skills(skills))
+    ts = learner.init(keys, stack_skills(skills))
     host = dict(iteration=0, env_steps=0, wall_time=0.0, episodes=[0] * args.num_seeds,
                 rows=[[] for _ in seed_args],
                 eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 7)).tolist())
     if resuming:
         ts, saved = common.restore_checkpoint(run_dirs[0], ts, "rhpo_mjx.py", step)
         host.update(saved, episodes=[saved["episodes"]], rows=[saved["rows"]])
-        if _tree_digest(jax.tree.map(lambda x: x[0], ts.frozen)) != _tree_digest(skills[0].params):
-            raise ValueError(f"the bank's snapshots {list(skills[0].indices)} differ from the skills {run_dirs[0]} "
-                             "was trained with (bank changed or moved?)")
         common.write_run_config(run_dirs[0], args)  # with the flags this resume changed, for the next one
 
-    cleanup = contextlib.ExitStack()  # undone in reverse order however the run ends
-    with cleanup:
-        if args.track:
-            cleanup.callback(common.start_wandb(args, run_dirs[0], config))
-        writers = [common.summary_writer(d) for d in run_dirs]
-        cleanup.callback(lambda: [w.close() for w in writers])  # the writers of the moment (`save` replaces them)
+    with common.session(seed_args, run_dirs, "rhpo_mjx.py", resuming, progress) as run:
         if not resuming:
-            together = f" (trained in one process with seeds {[a.seed for a in seed_args]})" if args.num_seeds > 1 else ""
-            for w, a, sk in zip(writers, seed_args, skills):
-                w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
-                    f"|{k}|{v}|" for k, v in {**config, "seed": a.seed}.items()) + together)
+            for w, sk in zip(run.writers, skills):
                 w.add_text("skills", f"phase {args.phase}, bank positions {list(sk.indices)}, episodes {list(sk.episodes)}")
-        started, iteration_s = [False], [None]  # for the line a stop signal prints
-        stop_signal, undo_signals = common.stop_on_signals(
-            lambda name: common.stop_notice(name, started[0], iteration_s[0]))
-        cleanup.callback(undo_signals)
-
         steps_per_iter = args.num_envs * args.traj_len  # per seed
         total_iters = math.ceil(args.total_env_steps / steps_per_iter)
-        K = fns["learner_steps"]
-        t0 = time.time()
-        if "compiled" not in fns:  # compile once per process and config, outside the timed loop
-            fns["compiled"] = fns["iteration"].lower(ts).compile()
-        iteration_fn = fns["compiled"]
-        for w in writers:
-            w.add_scalar("perf/compile_s", time.time() - t0, host["iteration"])
+        iteration_fn = run.compiled(learner.iteration, ts, step=host["iteration"])
         for run_dir, sk in zip(run_dirs, skills):
             print(f"run {run_dir}: phase {args.phase}, skills at episodes {list(sk.episodes)}", file=sys.stderr)
-        print(f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, {K} learner steps per seed and "
-              f"iteration, {total_iters} iterations", file=sys.stderr)
+        print(f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, {learner.learner_steps} learner "
+              f"steps per seed and iteration, {total_iters} iterations", file=sys.stderr)
 
         def evaluate(ts):
             key, k_eval = jax.random.split(jnp.asarray(host["eval_key"], jnp.uint32))
             host["eval_key"] = np.asarray(key).tolist()
-            res = common.evaluate_policies(fns["env"], fns["eval_policy"], {"params": ts.params, "frozen": ts.frozen},
-                                           k_eval, args.eval_rollouts)
-            common.log_learning_curves(run_dirs, writers, host["rows"], res, args.task, fns["env"].task_names,
+            res = common.evaluate_policies(env, learner.eval_policy, {"params": ts.params, "frozen": ts.frozen}, k_eval,
+                                           args.eval_rollouts)
+            common.log_learning_curves(run_dirs, run.writers, host["rows"], res, args.task, env.task_names,
                                        host["env_steps"], host["episodes"], host["wall_time"])
             return float(np.mean(res[f"{args.task}_mean"]))
 
-        last_save = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
-
-        def save(it):
-            for i, run_dir in enumerate(run_dirs):
-                writers[i] = common.flush_writer(writers[i])  # the curves reach at least as far as the checkpoint
-                meta = dict(host, episodes=host["episodes"][i], rows=host["rows"][i])
-                common.save_checkpoint(run_dir, it, seed_state(ts, i, args.num_envs), meta)
-            last_save[0] = time.time()
+        def checkpoint(it):
+            run.checkpoint(it, ((seed_state(ts, i, args.num_envs), dict(host, episodes=host["episodes"][i],
+                                                                         rows=host["rows"][i]))
+                                for i in range(len(run_dirs))))
 
         start_iteration = host["iteration"]
-        bar = tqdm(total=total_iters * steps_per_iter * args.num_seeds,
-                   initial=min(host["iteration"], total_iters) * steps_per_iter * args.num_seeds,
-                   unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
-        cleanup.callback(bar.close)
+        bar = run.progress_bar(total_iters * steps_per_iter * args.num_seeds,
+                               min(host["iteration"], total_iters) * steps_per_iter * args.num_seeds,
+                               unit="step", unit_scale=True)
         last_return = host["rows"][0][-1]["eval_return_mean"] if host["rows"][0] else None
-        if progress:
-            cleanup.callback(common.keep_redrawing(bar))
-        cleanup.callback(common.quiet_third_party(os.path.join(run_dirs[0], common.THIRD_PARTY_LOG)))
-        started[0] = True
-        while host["iteration"] < total_iters and not stop_signal():
+        run.started = True
+        while host["iteration"] < total_iters and not run.stop_signal():
             t_start = time.time()
             ts, metrics = iteration_fn(ts)
             metrics = jax.device_get(metrics)  # the one host round trip of an iteration
             dt = time.time() - t_start
-            iteration_s[0] = dt
+            run.iteration_s = dt
             host["iteration"] += 1
             host["env_steps"] += steps_per_iter
             host["wall_time"] += dt
             it, x = host["iteration"], host["env_steps"]
             updates = float(np.sum(metrics["perf/learner_updates"]))  # all seeds'
-            for i, w in enumerate(writers):
+            for i, w in enumerate(run.writers):
                 host["episodes"][i] += int(round(float(metrics["charts/episodes_this_iter"][i])))
                 for k, v in metrics.items():
                     w.add_scalar(k, float(v[i]), x)
                 w.add_scalar("charts/episodes", host["episodes"][i], x)
-                # throughput of the whole process (all seeds), the number a user compares
-                w.add_scalar("perf/env_steps_per_s", steps_per_iter * args.num_seeds / dt, x)
-                w.add_scalar("perf/updates_per_s", updates / dt, x)
-                w.add_scalar("perf/iteration_s", dt, x)
-            if it == 1 or it % args.eval_every == 0 or it == total_iters:
+            run.log_perf(x, dt, steps_per_iter * args.num_seeds, updates=updates)
+            if common.eval_due(x, steps_per_iter, args.eval_every, it, total_iters):
                 last_return = evaluate(ts)
-            if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_save[0], args.checkpoint_every_s) \
-                    and it < total_iters and not stop_signal():
-                save(it)
+            if run.checkpoint_due(it) and it < total_iters and not run.stop_signal():
+                checkpoint(it)
             bar.update(steps_per_iter * args.num_seeds)
             bar.set_postfix(sps=f"{steps_per_iter * args.num_seeds / dt:.0f}", ups=f"{updates / dt:.1f}",
                             ep=host["episodes"][0], ret="-" if last_return is None else f"{last_return:.1f}")
         if host["iteration"] != start_iteration or not resuming:
-            save(host["iteration"])
-    if stop_signal():
-        raise common.Stopped(stop_signal(), host["iteration"], f"python rhpo_mjx.py --resume {run_dirs[0]}"
-                             + (f" (and each of {', '.join(run_dirs[1:])})" if len(run_dirs) > 1 else ""))
+            checkpoint(host["iteration"])
+    run.raise_if_stopped(host["iteration"])
     return run_dirs[0]
 
 

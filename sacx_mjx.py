@@ -1,63 +1,31 @@
 """SAC-X baseline on MJX (Riedmiller et al. 2018, "Learning by Playing"), CleanRL style.
 
     python sacx_mjx.py --env jaco --task lift_red --aux reach_red move_red       # SAC-U
-    python sacx_mjx.py --env jaco --schedule sacq                                # SAC-Q
-    python sacx_mjx.py --resume runs/jaco__sacx_mjx__1__1700000000              # continue exactly
-    python sacx_mjx.py --num-seeds 5                                             # seeds 1-5 in one process
+    python sacx_mjx.py --env jaco --schedule sacq --num-seeds 5                  # SAC-Q, seeds 1-5
 
-Intentions are the main task (index 0) followed by the auxiliaries. Every actor follows the policy
-of the intention its scheduler picked; the scheduler picks anew at every `schedule_period`-th step
-of the actor's episode (SAC-U: uniformly; SAC-Q: Boltzmann over a learned table of main-task
-returns). All actors write T-step trajectory segments, with EVERY intention's reward at every step
-(from `state.metrics`) and the behaviour log-probability, into one shared FIFO replay. Every
-intention's policy head and Q head learn off-policy from that replay on its own reward:
-  critic: Retrace (Munos et al. 2016) over the segment with the target networks, bootstrapping at
-          time-limit truncations and not at terminations, trace cut at every episode boundary;
-  policy: MPO (Abdolmaleki et al. 2018) with decoupled mean/stddev KL constraints per dimension,
-          one set of dual variables per intention (acme's defaults).
-MPO rather than SAC's entropy-regularised policy step: the project's other scripts (selmo_mjx.py,
-rhpo_mjx.py) use MPO, so the comparison in the RHPO figure differs only in what it should (hand-
-designed auxiliary rewards vs. SelMo skills), not in the policy optimiser. The loss, Retrace and the
-Gaussian math are a copy of selmo_mjx.py's, vmapped over intentions (a standalone file; the copies are
-kept equal by tests/test_mpo_copies.py).
+Intentions are the main task (index 0) followed by the auxiliaries; each has a policy head and a Q
+head on shared torsos of SelMo's sizes. Every actor follows the intention its scheduler picked,
+anew every `schedule_period` steps of its episode: SAC-U uniformly, SAC-Q by a Boltzmann draw over
+a table of the main-task return after each slot (`schedule_choose`, simpler than the paper's
+history-indexed table). All actors write T-step segments with every intention's reward and the
+behaviour log-prob into one FIFO replay (`init_replay`).
 
-Networks (the SelMo sizes, DESIGN.md; heads per intention on a shared torso, as in SAC-X):
-  policy: obs in [-1, 1] -> FC256 elu FC256 elu (shared) -> per intention FC128 elu -> Gaussian head
-          (mean, stddev = init_scale * softplus(x) / softplus(0) + min_scale, acme's head form)
-  critic: tanh([obs, action]) -> FC512 elu FC512 elu (shared) -> per intention FC256 elu -> FC1
-  With one intention these are selmo_mjx's networks (README, "last hidden layer").
-
-Scheduler. An actor's episode is cut into slots of `schedule_period` steps; at each slot start the
-actor draws an intention. SAC-U: uniform. SAC-Q (simplified from Riedmiller et al., whose table is
-indexed by the whole history of earlier choices): a table Q[slot, intention] of the main-task
-return collected from that slot to the episode end, a running average (step `sacq_lr`) updated
-at every episode end; choice = uniform with probability `sacq_epsilon`, else a Boltzmann draw
-over Q[slot] / `sacq_temperature`. The table is also kept (and logged) under SAC-U.
-
-Replay: FIFO of `replay_size` segments of T steps: obs, true next obs (`obs_before_reset`; both
-are stored, as a segment may hold an episode boundary), action, every intention's reward,
-terminal (termination, no bootstrap), done (any episode end, trace cut), behaviour log-prob.
-JACO at the defaults: 5e4 x 50 x (2 x 72 + 9 + 3 + 4) floats = 1.6 GB on the device.
-
-One jitted `iteration` collects T steps in all envs, inserts the segments, and runs K learner
-steps in a `lax.scan` (K = round(32 * num_envs / batch_size), 512 at 1024 envs, so that each
-trajectory is sampled ~`samples_per_insert` = 32 times on average over its life in the
-replay, like SelMo's learners); its state is donated, nothing goes to the host per update. The
-learner waits (collects only) until the replay holds `learning_starts` trajectories.
+One jitted `iteration` (state donated, vmapped over --num-seeds) collects T steps, inserts them,
+and, once the replay holds `learning_starts` segments, runs K = 32 * num_envs / batch_size learner
+steps in a lax.scan. Every intention learns off-policy on its own reward: Retrace for the critic,
+MPO with decoupled mean and stddev KL duals for the policy, vmapped over intentions. MPO rather than
+SAC's entropy step, so that Fig 5 compares hand-designed auxiliaries with SelMo skills, not two
+optimisers; the MPO, Retrace and Gaussian pieces copy selmo_mjx.py's (tests/test_mpo_copies.py).
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import functools
-import json
 import math
-import os
 import sys
 import time
 import warnings
-from typing import Literal, NamedTuple, Optional, Sequence
+from typing import Any, Literal, NamedTuple, Optional, Sequence
 
 import common
 
@@ -65,25 +33,16 @@ import common
 # ===============================================================================================
 # Config
 # ===============================================================================================
-@dataclasses.dataclass(frozen=True)
-class Args:
-    # -- experiment ------------------------------------------------------------------------------
+@dataclasses.dataclass
+class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the three scripts share, then SAC-X's
     exp_name: str = "sacx"
     """Name of the experiment, part of the run directory."""
-    seed: int = 1
-    """Seed of every random draw (networks, envs, scheduler, sampling)."""
-    num_seeds: int = 1
-    """Train seeds seed .. seed+num_seeds-1 side by side in one process, one run directory each (README, "seeds")."""
-    run_root: str = "runs"
-    """Parent of the run directories runs/{env}__{exp_name}__{seed}__{int(time)}."""
-    track: bool = False
-    """Mirror the TensorBoard logs to Weights & Biases."""
-    wandb_project_name: str = "selmo-mjx"
-    """W&B project (with --track)."""
-    wandb_entity: Optional[str] = None
-    """W&B entity (team)."""
     resume: Optional[str] = None
     """Run directory to continue exactly, with its own config; of the flags given, only --total-env-steps, --checkpoint-every(-s), --track and --wandb-* change it."""
+    checkpoint_every: int = 100
+    """Iterations between checkpoints (full state incl. replay; 0: only at the end)."""
+    num_seeds: int = 1
+    """Train seeds seed .. seed+num_seeds-1 side by side in one process, one run directory each (README, "seeds")."""
     # -- environment and intentions --------------------------------------------------------------
     env: str = "jaco"
     """Env name for envs.make."""
@@ -154,8 +113,8 @@ class Args:
     """Adam step size of the critic."""
     dual_lr: float = 1e-2
     """Adam step size of the MPO dual variables (acme)."""
-    grad_clip: float = 40.0
-    """Global gradient-norm clip of policy and critic (acme)."""
+    grad_norm_clip: float = 40.0
+    """Global gradient-norm clip of each optimiser (acme: 40)."""
     # -- networks --------------------------------------------------------------------------------
     policy_torso: tuple[int, ...] = (256, 256)
     """Shared policy layers (elu)."""
@@ -165,23 +124,19 @@ class Args:
     """Shared critic layers (elu) after tanh(input)."""
     critic_head: int = 256
     """Per-intention critic layer before the scalar output."""
-    init_scale: float = 0.5
+    policy_init_scale: float = 0.5
     """Initial policy stddev."""
-    min_scale: float = 1e-4
+    policy_min_scale: float = 1e-4
     """Smallest policy stddev."""
-    # -- evaluation, logging, checkpoints --------------------------------------------------------
+    # -- evaluation ------------------------------------------------------------------------------
     eval_every: int = 200_000
-    """Env steps between evaluations of the main-task policy (also after the first and last iteration)."""
-    eval_episodes: int = 20
-    """Rollouts per evaluation, policy mean, full episodes."""
-    checkpoint_every: int = 100
-    """Iterations between checkpoints (full state incl. replay; 0: only at the end)."""
-    checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
-    """Also checkpoint once this many seconds have passed since the last one (0: by iterations only)."""
+    """Env steps between evaluations of the main-task policy (at each multiple; also after the first and last iteration)."""
 
 
 # What --resume takes from the command line; every other flag keeps the run's value.
-RESUMABLE = ("total_env_steps", "checkpoint_every", "checkpoint_every_s", "track", "wandb_project_name", "wandb_entity")
+RESUMABLE = ("total_env_steps", *common.RUN_FLAGS)
+# Fields that change nothing a jitted function computes.
+NOT_COMPUTATION = (*common.NOT_COMPUTATION, "total_env_steps", "eval_every", "eval_rollouts")
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
@@ -193,8 +148,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
 if __name__ == "__main__" and {"-h", "--help"} & set(sys.argv[1:]):
     parse_args()  # prints the help and exits before JAX and MJX load, which takes seconds
 
-# XLA's CPU fusion emitters blow up on kinematic chains (DESIGN.md): importing envs sets XLA's CPU
-# flag where this jaxlib knows it (envs/__init__), which must happen before JAX makes its backend.
+# XLA's CPU fusion emitters make MJX's kinematic chains hundreds of times slower: importing envs sets
+# XLA's CPU flag where this jaxlib knows it (envs/__init__), which must happen before JAX makes its backend.
 import envs  # noqa: E402
 import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
@@ -276,7 +231,8 @@ class Spec:
 
 
 def make_networks(args: Args, spec: Spec):
-    policy = Policy(spec.action_dim, spec.num_intentions, args.policy_torso, args.policy_head, args.init_scale, args.min_scale)
+    policy = Policy(spec.action_dim, spec.num_intentions, args.policy_torso, args.policy_head,
+                    args.policy_init_scale, args.policy_min_scale)
     critic = Critic(spec.num_intentions, args.critic_torso, args.critic_head)
     return policy, critic
 
@@ -518,12 +474,13 @@ def schedule_observe(sched, slot, main_reward, done, args: Args):
 # ===============================================================================================
 def make_optimizers(args: Args):
     """(policy, critic, dual) optimisers: Adam after global-norm clipping, as in selmo_mjx."""
-    clip = optax.clip_by_global_norm(args.grad_clip)
+    clip = optax.clip_by_global_norm(args.grad_norm_clip)
     return (optax.chain(clip, optax.adam(args.policy_lr)), optax.chain(clip, optax.adam(args.critic_lr)),
             optax.chain(clip, optax.adam(args.dual_lr)))
 
 
-def init_learner(key, args: Args, spec: Spec):
+def init_mpo(key, args: Args, spec: Spec):
+    """The MPO learner's state of one seed: networks, targets, per-intention duals, optimisers, step count."""
     policy, critic = make_networks(args, spec)
     policy_opt, critic_opt, dual_opt = make_optimizers(args)
     k_pi, k_q = jax.random.split(key)
@@ -566,21 +523,21 @@ def make_learner_update(args: Args, spec: Spec, normalise):
     t_len = args.traj_len
     n_i = spec.num_intentions
 
-    def loss_fn(params, learner, batch, key):
+    def loss_fn(params, mpo, batch, key):
         obs = normalise(batch["obs"])  # (B, T, D)
         next_obs = normalise(batch["next_obs"])
         states = bootstrap_states(obs, next_obs, batch["done"])  # (B, T+1, D)
-        t_mean, t_std = policy.apply(learner["target_policy"], states)  # (B, T+1, I, A)
+        t_mean, t_std = policy.apply(mpo["target_policy"], states)  # (B, T+1, I, A)
         noise = jax.random.normal(key, (args.num_action_samples,) + t_mean.shape)
         sampled = t_mean + t_std * noise  # (N, B, T+1, I, A): intention i's samples for head i
-        q_sampled = critic.apply(learner["target_critic"], states, sampled)  # (N, B, T+1, I)
+        q_sampled = critic.apply(mpo["target_critic"], states, sampled)  # (N, B, T+1, I)
 
         # -- critic: Retrace targets per intention on its own reward -----------------------------
         actions_i = jnp.broadcast_to(batch["action"][..., None, :], batch["action"].shape[:-1] + (n_i, spec.action_dim))
         q_online = critic.apply(params["critic"], obs, actions_i)  # (B, T, I)
-        q_target_taken = critic.apply(learner["target_critic"], obs, actions_i)
+        q_target_taken = critic.apply(mpo["target_critic"], obs, actions_i)
         v_next = jnp.mean(q_sampled[:, :, 1:], axis=0)  # (B, T, I)
-        pi_mean, pi_std = policy.apply(learner["target_policy"], obs)
+        pi_mean, pi_std = policy.apply(mpo["target_policy"], obs)
         log_pi = gaussian_log_prob(actions_i, pi_mean, pi_std)  # (B, T, I)
         log_rhos = log_pi - batch["logp_mu"][..., None]
         per_seq = jax.vmap(  # over intentions (axis -1), then batch (axis 0)
@@ -616,16 +573,16 @@ def make_learner_update(args: Args, spec: Spec, normalise):
         metrics["policy_loss"] = policy_loss
         return critic_loss + policy_loss, metrics
 
-    def update(learner, batch, key):
-        params = {"policy": learner["policy"], "critic": learner["critic"], "duals": learner["duals"]}
-        grads, metrics = jax.grad(loss_fn, has_aux=True)(params, learner, batch, key)
-        upd, opt_policy = policy_opt.update(grads["policy"], learner["opt_policy"])
-        policy_params = optax.apply_updates(learner["policy"], upd)
-        upd, opt_critic = critic_opt.update(grads["critic"], learner["opt_critic"])
-        critic_params = optax.apply_updates(learner["critic"], upd)
-        upd, opt_duals = dual_opt.update(grads["duals"], learner["opt_duals"])
-        duals = clip_duals(optax.apply_updates(learner["duals"], upd))  # acme's floor of -18
-        steps = learner["steps"] + 1
+    def update(mpo, batch, key):
+        params = {"policy": mpo["policy"], "critic": mpo["critic"], "duals": mpo["duals"]}
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(params, mpo, batch, key)
+        upd, opt_policy = policy_opt.update(grads["policy"], mpo["opt_policy"])
+        policy_params = optax.apply_updates(mpo["policy"], upd)
+        upd, opt_critic = critic_opt.update(grads["critic"], mpo["opt_critic"])
+        critic_params = optax.apply_updates(mpo["critic"], upd)
+        upd, opt_duals = dual_opt.update(grads["duals"], mpo["opt_duals"])
+        duals = clip_duals(optax.apply_updates(mpo["duals"], upd))  # acme's floor of -18
+        steps = mpo["steps"] + 1
         new = {
             "policy": policy_params,
             "critic": critic_params,
@@ -634,8 +591,8 @@ def make_learner_update(args: Args, spec: Spec, normalise):
             "opt_critic": opt_critic,
             "opt_duals": opt_duals,
             "steps": steps,
-            "target_policy": optax.periodic_update(policy_params, learner["target_policy"], steps, args.target_update_period),
-            "target_critic": optax.periodic_update(critic_params, learner["target_critic"], steps, args.target_update_period),
+            "target_policy": optax.periodic_update(policy_params, mpo["target_policy"], steps, args.target_update_period),
+            "target_critic": optax.periodic_update(critic_params, mpo["target_critic"], steps, args.target_update_period),
         }
         return new, metrics
 
@@ -650,12 +607,18 @@ def learner_steps_per_iteration(args: Args) -> int:
     return max(1, round(args.samples_per_insert * args.num_envs / args.batch_size))
 
 
-@functools.lru_cache(maxsize=4)
-def build(graph_args: Args):
-    """Env, spec and the jitted functions of a config. Cached on the fields that shape the graph,
-    so that tests (and a resume in the same process) compile once."""
-    args = graph_args
-    env = make_env(args)
+class Learner(NamedTuple):
+    """The jitted functions of one configuration (`make_learner`)."""
+
+    init: Any  # keys [S, 2] -> the seeds' state (its leaves lead with [S], the envs' with [S * N])
+    iteration: Any  # (state, learn) -> (state, metrics [S]) (state donated)
+    eval_policy: Any  # (policy params, obs) -> the main-task policy's mean: one object, compiled once
+    spec: Spec
+    learner_steps: int  # K per seed and iteration
+
+
+def make_learner(args: Args, env) -> Learner:
+    """The jitted functions of `args` on `env` (`get_learner` caches them)."""
     spec = make_spec(args, env)
     train_env = envs.wrap_for_training(env)
     normalise = normaliser(env.observation_bounds)
@@ -671,7 +634,7 @@ def build(graph_args: Args):
         k_l, k_e, k_s = jax.random.split(key, 3)
         env_state = train_env.reset(jax.random.split(k_e, N))
         return {
-            "learner": init_learner(k_l, args, spec),
+            "mpo": init_mpo(k_l, args, spec),
             "replay": init_replay(args, spec),
             "env": env_state,
             "sched": init_scheduler(args, spec, N),
@@ -719,29 +682,29 @@ def build(graph_args: Args):
         sched = jax.vmap(lambda sc, sl, r, d: schedule_observe(sc, sl, r, d, args))(sched, slot, reward[..., 0], done)
         return (nstate, sched, ep_return), (step, finished)
 
-    def learn(learner, replay, key):
-        def body(learner, key):
+    def learn(mpo, replay, key):
+        def body(mpo, key):
             k_b, k_u = jax.random.split(key)
-            return update(learner, replay_sample(replay, k_b, args.batch_size), k_u)
+            return update(mpo, replay_sample(replay, k_b, args.batch_size), k_u)
 
-        learner, metrics = jax.lax.scan(body, learner, jax.random.split(key, k))
-        return learner, jax.tree.map(jnp.mean, metrics)
+        mpo, metrics = jax.lax.scan(body, mpo, jax.random.split(key, k))
+        return mpo, jax.tree.map(jnp.mean, metrics)
 
     def iteration(state, do_learn):
         """Collection in all seeds' envs, then each seed's learner (vmapped); metrics lead with [S]."""
         key, k_c, k_l = jnp.moveaxis(jax.vmap(lambda kk: jax.random.split(kk, 3))(state["key"]), 1, 0)
         step_keys = jnp.swapaxes(jax.vmap(lambda kk: jax.random.split(kk, args.traj_len))(k_c), 0, 1)  # (T, S, 2)
         carry = (state["env"], state["sched"], state["ep_return"])
-        policy_params = state["learner"]["policy"]
+        policy_params = state["mpo"]["policy"]
         carry, (steps, finished) = jax.lax.scan(lambda c, kk: collect(policy_params, c, kk), carry, step_keys)
         segments = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 2), steps)  # (T, S, N, ...) -> (S, N, T, ...)
         replay = jax.vmap(replay_insert)(state["replay"], segments)
         learn_seeds = jax.vmap(learn)
-        learn_shape = jax.eval_shape(learn_seeds, state["learner"], replay, k_l)[1]
-        learner, lmetrics = jax.lax.cond(
+        learn_shape = jax.eval_shape(learn_seeds, state["mpo"], replay, k_l)[1]
+        mpo, lmetrics = jax.lax.cond(
             do_learn,
-            lambda: learn_seeds(state["learner"], replay, k_l),
-            lambda: (state["learner"], jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), learn_shape)),
+            lambda: learn_seeds(state["mpo"], replay, k_l),
+            lambda: (state["mpo"], jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), learn_shape)),
         )
         episodes = jnp.sum(finished["episodes"], axis=0)  # (S,)
         returns = jnp.sum(finished["returns"], axis=0)  # (S, I)
@@ -753,40 +716,21 @@ def build(graph_args: Args):
         for h in range(carry[1]["q_table"].shape[1]):
             for i, name in enumerate(spec.intentions):
                 metrics[f"sacq_table/slot{h}_{name}"] = carry[1]["q_table"][:, h, i]
-        new_state = {"learner": learner, "replay": replay, "env": carry[0], "sched": carry[1], "ep_return": carry[2], "key": key}
+        new_state = {"mpo": mpo, "replay": replay, "env": carry[0], "sched": carry[1], "ep_return": carry[2], "key": key}
         return new_state, metrics
 
     def eval_policy(policy_params, obs):
         """The deterministic main-task policy (intention 0's mean) for one observation."""
         return policy.apply(policy_params, normalise(obs))[0][0]
 
-    return {
-        "env": env,
-        "spec": spec,
-        "init_state": jax.jit(init_state),
-        "iteration": jax.jit(iteration, donate_argnums=(0,)),
-        "eval_policy": eval_policy,  # one function object per config: common's evaluator compiles once
-        "learner_steps": k,
-    }
+    return Learner(jax.jit(init_state), jax.jit(iteration, donate_argnums=(0,)), eval_policy, spec, k)
 
 
-def graph_key(args: Args) -> Args:
-    """The fields of args that do not change any jitted function are reset to defaults."""
-    d = Args()
-    return dataclasses.replace(
-        args,
-        exp_name=d.exp_name,
-        seed=d.seed,
-        run_root=d.run_root,
-        track=d.track,
-        wandb_project_name=d.wandb_project_name,
-        wandb_entity=d.wandb_entity,
-        resume=None,
-        total_env_steps=d.total_env_steps,
-        eval_every=d.eval_every,
-        checkpoint_every=d.checkpoint_every,
-        checkpoint_every_s=d.checkpoint_every_s,
-    )
+@common.cached_per_computation(NOT_COMPUTATION)
+def get_learner(args: Args):
+    """(env, Learner) of `args`, built once per process for each computation config."""
+    env = make_env(args)
+    return env, make_learner(args, env)
 
 
 # ===============================================================================================
@@ -797,10 +741,10 @@ def validate_args(args: Args) -> None:
     common.check_flags(args, positive=[
         "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "schedule_period",
         "samples_per_insert", "target_update_period", "num_action_samples", "epsilon", "epsilon_mean",
-        "epsilon_stddev", "policy_lr", "critic_lr", "dual_lr", "sacq_lr", "sacq_temperature", "init_scale",
-        "eval_every", "eval_episodes"],
+        "epsilon_stddev", "policy_lr", "critic_lr", "dual_lr", "sacq_lr", "sacq_temperature",
+        "policy_init_scale", "eval_every", "eval_rollouts"],
         non_negative=["episode_length", "learner_steps", "learning_starts", "checkpoint_every", "checkpoint_every_s",
-                      "min_scale"],
+                      "policy_min_scale"],
         unit_interval=["discount", "retrace_lambda", "sacq_epsilon"])
     common.check_seeds_and_replay(args)
 
@@ -846,145 +790,90 @@ def learns(args: Args, iteration: int) -> bool:
     return replay_after >= max(min(args.learning_starts, args.replay_size), args.batch_size)
 
 
-def train(args: Args) -> str:
+def train(args: Args, progress: bool = True) -> str:
     """Runs (or resumes) an experiment; returns its (first seed's) run directory. A resume
     (`args.resume`) takes every field from the run's config.json except the RESUMABLE ones, which
     come from `args` (`parse_args` gives them the run's values unless a command line sets them).
     SIGINT or SIGTERM stops the run after the iteration in flight, with a checkpoint, and raises
     common.Stopped."""
-    from tqdm import tqdm
-
-    if args.resume:  # every check a resume can fail, before anything is built: seconds, not a compile
+    resuming = args.resume is not None
+    if resuming:  # every check a resume can fail, before anything is built: seconds, not a compile
         args = common.resumed_args(args, "sacx_mjx.py", RESUMABLE)
         step, _ = common.checkpoint_to_resume(args.resume, "sacx_mjx.py")
-        run_dirs = [args.resume]
     else:
         common.check_run_root(args.run_root)
-        stamp = int(time.time())
-        run_dirs = [os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{args.seed + i}__{stamp}")
-                    for i in range(args.num_seeds)]
     validate_args(args)
-    if not args.resume:
+    if not resuming:
         for line in ignored(args):
             print(f"sacx_mjx.py: {line}", file=sys.stderr)
-    fns = build(graph_key(args))  # unknown env or task -> ValueError, before a run directory is made
-    spec, k = fns["spec"], fns["learner_steps"]
-    if not args.resume:  # only once the flags are known to be good
-        for run_dir in run_dirs:
-            if os.path.exists(run_dir):
-                raise ValueError(f"run directory {run_dir} exists; wait a second or change --exp-name")
-        for run_dir in run_dirs:
-            os.makedirs(run_dir)
+    env, learner = get_learner(args)  # unknown env or task -> ValueError, before a run directory is made
+    spec, k = learner.spec, learner.learner_steps
     # Each seed as a run of its own: the config its directory records (and a resume of it reads).
-    seed_args = [dataclasses.replace(args, seed=args.seed + i, num_seeds=1) for i in range(args.num_seeds)]
+    seed_args = common.per_seed(args)
+    run_dirs = [args.resume] if resuming else common.new_run_dirs(args, seed_args)
     steps_per_iter = args.num_envs * args.traj_len  # per seed
     total_iters = math.ceil(args.total_env_steps / steps_per_iter)
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
-    if args.resume:  # the template is shapes only: no second replay on the device
-        state, meta = common.restore_checkpoint(run_dirs[0], jax.eval_shape(fns["init_state"], keys), "sacx_mjx.py",
-                                                step)
-        it, env_steps, episodes = meta["iteration"], meta["env_steps"], [meta["episodes"]]
-        wall_offset, rows, eval_key = meta["wall_time"], [meta["eval_rows"]], jnp.asarray(meta["eval_key"], jnp.uint32)
-        last_eval = meta["last_eval"]
+    host = dict(iteration=0, env_steps=0, wall_time=0.0, episodes=[0] * args.num_seeds, rows=[[] for _ in seed_args],
+                eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 12345)).tolist())
+    if resuming:  # the template is shapes only: no second replay on the device
+        state, saved = common.restore_checkpoint(run_dirs[0], jax.eval_shape(learner.init, keys), "sacx_mjx.py",
+                                                 step)
+        host.update(saved, episodes=[saved["episodes"]], rows=[saved["rows"]])
         common.write_run_config(run_dirs[0], args)  # with the flags this resume changed, for the next one
-    else:
-        # Committed to the device like a restored state, so that a resumed run hits the same compiled code.
-        state = jax.device_put(fns["init_state"](keys), jax.devices()[0])
-        it, env_steps, wall_offset, last_eval = 0, 0, 0.0, -1
-        episodes, rows = [0] * args.num_seeds, [[] for _ in seed_args]
-        eval_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 12345)
-        for run_dir, a in zip(run_dirs, seed_args):
-            common.write_run_config(run_dir, a)
-    start_iteration = it
+    else:  # committed to the device like a restored state, so that a resumed run hits the same compiled code
+        state = jax.device_put(learner.init(keys), jax.devices()[0])
 
-    cleanup = contextlib.ExitStack()  # undone in reverse order however the run ends
-    with cleanup:
-        if args.track:  # before the first SummaryWriter, so that W&B patches it (CleanRL's order)
-            cleanup.callback(common.start_wandb(args, run_dirs[0], dataclasses.asdict(args)))
-        writers = [common.summary_writer(d) for d in run_dirs]
-        cleanup.callback(lambda: [w.close() for w in writers])  # the writers of the moment (`checkpoint` replaces them)
-        if not args.resume:
-            together = f" (trained in one process with seeds {[a.seed for a in seed_args]})" if args.num_seeds > 1 else ""
-            for w, a in zip(writers, seed_args):
-                w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
-                    f"|{k_}|{v}|" for k_, v in dataclasses.asdict(a).items()) + together)
-        started, iteration_s = [False], [None]  # for the line a stop signal prints
-        stop_signal, undo_signals = common.stop_on_signals(
-            lambda name: common.stop_notice(name, started[0], iteration_s[0]))
-        cleanup.callback(undo_signals)
-
-        last_save = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
-
-        def checkpoint():
-            for i, (run_dir, a) in enumerate(zip(run_dirs, seed_args)):
-                writers[i] = common.flush_writer(writers[i])  # the curves reach at least as far as the checkpoint
-                common.save_checkpoint(
-                    run_dir,
-                    it,
-                    seed_state(state, i, args.num_envs),
-                    {
-                        "args": dataclasses.asdict(a),
-                        "iteration": it,
-                        "env_steps": env_steps,
-                        "episodes": episodes[i],
-                        "wall_time": wall_offset + time.time() - start,
-                        "eval_rows": rows[i],
-                        "eval_key": np.asarray(eval_key).tolist(),
-                        "last_eval": last_eval,
-                        "intentions": list(spec.intentions),
-                    },
-                )
-            last_save[0] = time.time()
-
+    with common.session(seed_args, run_dirs, "sacx_mjx.py", resuming, progress) as run:
+        iteration_fn = run.compiled(learner.iteration, state, jnp.asarray(True), step=host["iteration"])
         for run_dir in run_dirs:
             print(f"run {run_dir}: intentions {spec.intentions}", file=sys.stderr)
         print(f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, K={k} learner steps per seed and "
               f"iteration, {total_iters} iterations", file=sys.stderr)
-        start = time.time()
-        bar = tqdm(total=total_iters * steps_per_iter * args.num_seeds, initial=it * steps_per_iter * args.num_seeds,
-                   unit="step", dynamic_ncols=True)
-        cleanup.callback(bar.close)
+
+        def checkpoint(it):
+            run.checkpoint(it, ((seed_state(state, i, args.num_envs), dict(host, episodes=host["episodes"][i],
+                                                                            rows=host["rows"][i]))
+                                for i in range(len(run_dirs))))
+
+        start_iteration = host["iteration"]
+        bar = run.progress_bar(total_iters * steps_per_iter * args.num_seeds,
+                               host["iteration"] * steps_per_iter * args.num_seeds, unit="step")
         learner_names = ("q/", "retrace", "rho/", "critic", "policy", "mpo/", "losses/")
-        cleanup.callback(common.keep_redrawing(bar))
-        cleanup.callback(common.quiet_third_party(os.path.join(run_dirs[0], common.THIRD_PARTY_LOG)))
-        started[0] = True
-        while it < total_iters and not stop_signal():
+        run.started = True
+        while host["iteration"] < total_iters and not run.stop_signal():
             t0 = time.time()
-            do_learn = learns(args, it)
-            state, metrics = fns["iteration"](state, jnp.asarray(do_learn))
+            do_learn = learns(args, host["iteration"])
+            state, metrics = iteration_fn(state, jnp.asarray(do_learn))
             metrics = jax.device_get(metrics)
             dt = time.time() - t0
-            iteration_s[0] = dt
-            it += 1
-            env_steps += steps_per_iter
-            # throughput of the whole process (all seeds), the number a user compares
-            sps, ups = steps_per_iter * args.num_seeds / dt, (k * args.num_seeds / dt if do_learn else 0.0)
-            for i, w in enumerate(writers):
-                episodes[i] += int(metrics["episodes"][i])
+            run.iteration_s = dt
+            host["iteration"] += 1
+            host["env_steps"] += steps_per_iter
+            host["wall_time"] += dt
+            it, x = host["iteration"], host["env_steps"]
+            for i, w in enumerate(run.writers):
+                host["episodes"][i] += int(metrics["episodes"][i])
                 for name, value in metrics.items():
                     if (not do_learn and name.startswith(learner_names)) or (name.startswith("train_return") and not metrics["episodes"][i]):
                         continue  # nothing learned / no episode finished in this iteration
-                    w.add_scalar(f"train/{name}" if "/" not in name else name, float(value[i]), env_steps)
-                w.add_scalar("perf/env_steps_per_s", sps, env_steps)
-                w.add_scalar("perf/updates_per_s", ups, env_steps)
+                    w.add_scalar(f"train/{name}" if "/" not in name else name, float(value[i]), x)
+            updates = k * args.num_seeds if do_learn else 0.0
+            run.log_perf(x, dt, steps_per_iter * args.num_seeds, updates=updates)
             bar.update(steps_per_iter * args.num_seeds)
-            bar.set_postfix(sps=f"{sps:.0f}", ups=f"{ups:.1f}", ep=episodes[0])
-
-            if last_eval < 0 or env_steps - last_eval >= args.eval_every or it == total_iters:
-                eval_key, k_e = jax.random.split(eval_key)
-                res = common.evaluate_policies(fns["env"], fns["eval_policy"], state["learner"]["policy"], k_e,
-                                               args.eval_episodes)
-                common.log_learning_curves(run_dirs, writers, rows, res, args.task, spec.intentions, env_steps, episodes,
-                                           wall_offset + time.time() - start)
-                last_eval = env_steps
-            if (common.checkpoint_due(it, args.checkpoint_every, time.time() - last_save[0], args.checkpoint_every_s)
-                    or it == total_iters) and not stop_signal():
-                checkpoint()
-        if stop_signal() and (it != start_iteration or not args.resume):
-            checkpoint()
-    if stop_signal():
-        raise common.Stopped(stop_signal(), it, f"python sacx_mjx.py --resume {run_dirs[0]}"
-                             + (f" (and each of {', '.join(run_dirs[1:])})" if len(run_dirs) > 1 else ""))
+            bar.set_postfix(sps=f"{steps_per_iter * args.num_seeds / dt:.0f}", ups=f"{updates / dt:.1f}",
+                            ep=host["episodes"][0])
+            if common.eval_due(x, steps_per_iter, args.eval_every, it, total_iters):
+                key, k_e = jax.random.split(jnp.asarray(host["eval_key"], jnp.uint32))
+                host["eval_key"] = np.asarray(key).tolist()
+                res = common.evaluate_policies(env, learner.eval_policy, state["mpo"]["policy"], k_e, args.eval_rollouts)
+                common.log_learning_curves(run_dirs, run.writers, host["rows"], res, args.task, spec.intentions, x,
+                                           host["episodes"], host["wall_time"])
+            if (run.checkpoint_due(it) or it == total_iters) and not run.stop_signal():
+                checkpoint(it)
+        if run.stop_signal() and (host["iteration"] != start_iteration or not resuming):
+            checkpoint(host["iteration"])
+    run.raise_if_stopped(host["iteration"])
     return run_dirs[0]
 
 

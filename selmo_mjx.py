@@ -21,7 +21,6 @@ videos are common/'s. Choices the paper leaves open: README.md, "Choices and dev
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import json
@@ -29,21 +28,21 @@ import math
 import os
 import sys
 import time
-from typing import Any, Callable, Literal, NamedTuple, Optional, Sequence
+from typing import Any, Literal, NamedTuple, Optional, Sequence
 
 import common
-from common import export_bank, load_bank  # noqa: F401  (the bank's readers, as the docs name them)
+from common import parallel
 
 
 # =============================================================================================
 # Config (paper values unless noted; README "Choices and deviations" says why where they differ)
 # =============================================================================================
 @dataclasses.dataclass
-class Args:
+class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the three scripts share, then SelMo's
     exp_name: str = "selmo"
     """Name of the experiment (part of the run directory name)."""
-    seed: int = 1
-    """Seed of the whole run (env resets, network init, sampling)."""
+    resume: Optional[str] = None
+    """Run directory to continue exactly, with its own config; of the flags given, only --total-episodes, --max-iterations, --stop-after-s, --checkpoint-every(-s), --track, --wandb-* and the evaluation and video flags change it."""
     num_seeds: int = 1
     """Train seeds seed .. seed+num_seeds-1 side by side in one process, one run directory and bank each (README, "seeds")."""
     env: str = "op3"
@@ -52,16 +51,6 @@ class Args:
     """Override of the env's episode length in control steps (None: the env's default)."""
     env_config: tuple[str, ...] = ()
     """Overrides of the env's Config as KEY=VALUE, values in JSON (e.g. wide_observation_bounds=true)."""
-    track: bool = False
-    """Also log to Weights & Biases (CleanRL convention; TensorBoard is always written)."""
-    wandb_project_name: str = "selmo-mjx"
-    """W&B project."""
-    wandb_entity: Optional[str] = None
-    """W&B entity (team)."""
-    run_root: str = "runs"
-    """Folder that holds run directories `{env}__{exp_name}__{seed}__{time}`."""
-    resume: Optional[str] = None
-    """Run directory to continue exactly, with its own config; of the flags given, only --total-episodes, --max-iterations, --stop-after-s, --checkpoint-every(-s), --track, --wandb-* and the evaluation and video flags change it."""
 
     # -- run length --
     total_episodes: int = 100_000
@@ -96,8 +85,6 @@ class Args:
     """Each inserted trajectory is drawn about this many times; sets the learner steps (`learner_steps`)."""
     policy_steps_ratio: float = 1.0
     """Policy steps per model step."""
-    interleave_learner_steps: bool = False
-    """Run model and policy steps as pairs in one scan, as concurrent learners would (`learn`)."""
 
     # -- world model and curiosity reward --
     model_lr: float = 3e-4
@@ -164,18 +151,12 @@ class Args:
     # -- saving --
     snapshot_every_episodes: int = 100
     """Append the policy to the snapshot bank every this many episodes (at most once per iteration; plus the initial one)."""
-    checkpoint_every: int = 50
-    """Iterations between full-state checkpoints (0: only at the end); the two newest are kept."""
-    checkpoint_every_s: float = common.CHECKPOINT_EVERY_S
-    """Also checkpoint once this many seconds have passed since the last one (0: by iterations only)."""
 
     # -- emergence timelines and videos (paper Figs 3, 4) --
     evaluate: Optional[str] = None
     """Evaluate the bank of this run directory (timeline.csv/png, behaviour map, videos) instead of training."""
     evaluate_at_end: bool = True
     """Evaluate the whole bank when training ends (as --evaluate does)."""
-    eval_rollouts: int = 20
-    """Rollouts (policy mean, fresh random starts) per snapshot (paper: 20)."""
     eval_snapshot_chunk: int = 0
     """Snapshots evaluated per batched job; 0 = the whole bank in one job (set e.g. 8 on a CPU)."""
     eval_every_snapshots: int = 10
@@ -191,33 +172,25 @@ class Args:
 
 
 # Flags of `Args` a resumed run may change without changing the computation.
-RUN_LENGTH_FLAGS = ("total_episodes", "max_iterations", "stop_after_s", "checkpoint_every", "checkpoint_every_s", "track")
+RUN_LENGTH_FLAGS = ("total_episodes", "max_iterations", "stop_after_s", *common.RUN_FLAGS)
 # Flags that change what is evaluated or filmed, never the training computation.
 EVAL_FLAGS = ("evaluate", "evaluate_at_end", "eval_rollouts", "eval_snapshot_chunk", "eval_every_snapshots",
               "capture_video", "video_at_episodes", "video_best_on", "behaviour_novelty_threshold")
 # What --resume takes from the command line; every other flag keeps the run's value.
-RESUMABLE = RUN_LENGTH_FLAGS + EVAL_FLAGS + ("wandb_project_name", "wandb_entity")
-
-
-def upgrade_config(config: dict) -> dict:
-    """A saved config (config.json or a bank's) with the fields that runs of older versions lack."""
-    config = {"num_devices": 1, **config}  # runs from before --num-devices were single-device
-    if "env_config" not in config and config.get("env") == "jaco":  # runs from before the reach bounds
-        config["env_config"] = ["wide_observation_bounds=true"]
-    return config
+RESUMABLE = RUN_LENGTH_FLAGS + EVAL_FLAGS
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     """The Args of a command line (default sys.argv); with --resume RUN, RUN's config with the
     RESUMABLE flags that were given (`common.parse_args`)."""
-    return common.parse_args(Args, argv, "selmo_mjx.py", RESUMABLE, upgrade_config)
+    return common.parse_args(Args, argv, "selmo_mjx.py", RESUMABLE)
 
 
 if __name__ == "__main__" and {"-h", "--help"} & set(sys.argv[1:]):
     parse_args()  # prints the help and exits before JAX and MJX load, which takes seconds
 
-# XLA's CPU fusion emitters blow up on kinematic chains (DESIGN.md): importing envs sets XLA's CPU
-# flag where this jaxlib knows it (envs/__init__), which must happen before JAX makes its backend.
+# XLA's CPU fusion emitters make MJX's kinematic chains hundreds of times slower: importing envs sets
+# XLA's CPU flag where this jaxlib knows it (envs/__init__), which must happen before JAX makes its backend.
 import envs  # noqa: E402
 import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
@@ -662,29 +635,9 @@ class Learner(NamedTuple):
     policy_sample: Any  # (TrainState, key) -> (this device's indices, ok) (pure)
     model_update: Any  # (TrainState, batch) -> (TrainState, curiosity labels, stats) (pure)
     policy_update: Any  # (TrainState, batch, key) -> (TrainState, stats) (pure)
-    policy: Policy
-    critic: Critic
-    world_model: WorldModel
-    obs_bounds: tuple
     num_devices: int
     sharding: Any  # where the TrainState lives: one device, or a tree of NamedShardings
     distribute: Any  # (per-device fn(ts, *replicated), out_specs) -> jitted global fn (D > 1)
-
-
-class Devices(NamedTuple):
-    """What one device's iteration asks of the others. On one device each is the identity; the
-    data-parallel layer below (`mesh_devices`) gives the collectives of D devices."""
-
-    count: int = 1
-    index: Callable = lambda: 0  # this device's position
-    own_key: Callable = lambda key: key  # the key of this device's own draws (actions, replay samples)
-    mean: Callable = lambda tree: tree  # average over devices (gradients, stats)
-    sum: Callable = lambda tree: tree  # total over devices (episode counts, replay sizes)
-    max: Callable = lambda x: x
-    all: Callable = lambda ok: ok  # every device agrees (so that all take the same branch)
-
-
-ONE_DEVICE = Devices()
 
 
 def learner_steps(args: Args) -> tuple[int, int]:
@@ -717,10 +670,10 @@ def make_learner(args: Args, env) -> Learner:
     tasks = tuple(env.task_names)
     N, T = args.num_envs, args.traj_len
     k_model, k_policy = learner_steps(args)
-    D = resolve_num_devices(args)
+    D = parallel.num_devices(args.num_devices)
     if D > jax.device_count():
         raise ValueError(f"--num-devices {D} but only {jax.device_count()} device(s) visible")
-    dev = ONE_DEVICE if D == 1 else mesh_devices(D)
+    dev = parallel.devices(D)
     B = args.batch_size // D  # this device's share of the batch (all of it on one device)
 
     policy, critic, world_model = make_networks(args, obs_size, act_size)
@@ -759,7 +712,7 @@ def make_learner(args: Args, env) -> Learner:
         key, k_steps = jax.random.split(ts.key)
 
         def step(carry, k):
-            env_state, ep_ret, ep_len, fin = carry
+            env_state, ep_ret, ep_len, finished = carry
             obs = env_state.obs
             mean, std = policy.apply(ts.policy_params, norm(obs))
             action = mean + std * jax.random.normal(k, mean.shape)
@@ -769,22 +722,22 @@ def make_learner(args: Args, env) -> Learner:
             trunc = nxt.info["truncation"].astype(jnp.float32)
             task_r = jnp.stack([nxt.metrics[t] for t in tasks], axis=-1)
             ep_ret, ep_len = ep_ret + task_r, ep_len + 1
-            fin = dict(episodes=fin["episodes"] + jnp.sum(done),
-                       returns=fin["returns"] + jnp.sum(ep_ret * done[:, None], axis=0),
-                       lengths=fin["lengths"] + jnp.sum(ep_len * done),
-                       step_rewards=fin["step_rewards"] + jnp.sum(task_r, axis=0))
+            finished = dict(episodes=finished["episodes"] + jnp.sum(done),
+                       returns=finished["returns"] + jnp.sum(ep_ret * done[:, None], axis=0),
+                       lengths=finished["lengths"] + jnp.sum(ep_len * done),
+                       step_rewards=finished["step_rewards"] + jnp.sum(task_r, axis=0))
             transition = dict(obs=obs, action=action, logp=logp, next_obs=nxt.info["obs_before_reset"],
                               terminal=done * (1.0 - trunc), truncation=trunc)
             ep_ret, ep_len = ep_ret * (1.0 - done[:, None]), jnp.where(done > 0, 0, ep_len)
-            return (nxt, ep_ret, ep_len, fin), transition
+            return (nxt, ep_ret, ep_len, finished), transition
 
-        fin0 = dict(episodes=jnp.zeros(()), returns=jnp.zeros((len(tasks),)), lengths=jnp.zeros(()),
+        finished0 = dict(episodes=jnp.zeros(()), returns=jnp.zeros((len(tasks),)), lengths=jnp.zeros(()),
                     step_rewards=jnp.zeros((len(tasks),)))
-        (env_state, ep_ret, ep_len, fin), traj = jax.lax.scan(
-            step, (ts.env_state, ts.ep_return, ts.ep_length, fin0), jax.random.split(dev.own_key(k_steps), T))
+        (env_state, ep_ret, ep_len, finished), traj = jax.lax.scan(
+            step, (ts.env_state, ts.ep_return, ts.ep_length, finished0), jax.random.split(dev.own_key(k_steps), T))
         traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)  # [T, N, ...] -> [N, T, ...]
         ts = ts._replace(env_state=env_state, ep_return=ep_ret, ep_length=ep_len, key=key)
-        return ts, traj, fin
+        return ts, traj, finished
 
     # -- world model: one Adam step, and the curiosity labels of its batch -----------------------
     def model_loss(params, batch):
@@ -925,46 +878,20 @@ def make_learner(args: Args, env) -> Learner:
         return ts, (ok, stats)
 
     # -- one iteration ----------------------------------------------------------------------------
-    def learn(ts: TrainState, model_keys, policy_keys):
-        """All model and policy steps of an iteration; returns ts, (ok, stats) of each kind.
-
-        In sequence (K model steps, then the policy steps), or with --interleave-learner-steps as
-        pairs (model step, policy step) in one scan, half the loop trips: policy steps then also
-        draw D_pi items labelled earlier in the same iteration; unequal counts run the surplus last."""
-        if not args.interleave_learner_steps:
-            ts, model_out = jax.lax.scan(model_step, ts, model_keys)
-            ts, policy_out = jax.lax.scan(policy_step, ts, policy_keys)
-            return ts, model_out, policy_out
-
-        def pair(ts, keys):
-            ts, model_out = model_step(ts, keys[0])
-            ts, policy_out = policy_step(ts, keys[1])
-            return ts, (model_out, policy_out)
-
-        n = min(k_model, k_policy)
-        ts, (model_out, policy_out) = jax.lax.scan(pair, ts, (model_keys[:n], policy_keys[:n]))
-        concat = lambda a, b: jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, b)  # noqa: E731
-        if k_model > n:
-            ts, rest = jax.lax.scan(model_step, ts, model_keys[n:])
-            model_out = concat(model_out, rest)
-        if k_policy > n:
-            ts, rest = jax.lax.scan(policy_step, ts, policy_keys[n:])
-            policy_out = concat(policy_out, rest)
-        return ts, model_out, policy_out
-
     def iteration(ts: TrainState):
-        ts, traj, fin = collect(ts)
+        ts, traj, finished = collect(ts)
         key, key_insert, key_model, key_policy = jax.random.split(ts.key, 4)
         ts = ts._replace(key=key, model_replay=replay_insert_random(ts.model_replay, traj, dev.own_key(key_insert)))
-        ts, (m_ok, m_stats), (p_ok, p_stats) = learn(ts, jax.random.split(key_model, k_model),
-                                                      jax.random.split(key_policy, k_policy))
+        # K model steps, then the policy steps: the learner's updates, in one scan each.
+        ts, (m_ok, m_stats) = jax.lax.scan(model_step, ts, jax.random.split(key_model, k_model))
+        ts, (p_ok, p_stats) = jax.lax.scan(policy_step, ts, jax.random.split(key_policy, k_policy))
         metrics = {**_masked_mean(m_stats, m_ok), **_masked_mean(p_stats, p_ok)}
-        fin = dev.sum(fin)  # episode counts and returns of all devices' actors
-        episodes = fin["episodes"]
+        finished = dev.sum(finished)  # episode counts and returns of all devices' actors
+        episodes = finished["episodes"]
         metrics.update({
             "perf/model_updates": jnp.sum(m_ok), "perf/policy_updates": jnp.sum(p_ok),
             "charts/episodes_this_iter": episodes,
-            "charts/episode_length": fin["lengths"] / jnp.maximum(episodes, 1),
+            "charts/episode_length": finished["lengths"] / jnp.maximum(episodes, 1),
             "charts/terminations": dev.sum(jnp.sum(traj["terminal"])),
             "replay/model_size": dev.sum(ts.model_replay.size),
             "replay/model_eligible": dev.sum(jnp.sum(replay_eligible(ts.model_replay, args.n_max))),
@@ -972,19 +899,15 @@ def make_learner(args: Args, env) -> Learner:
             "replay/policy_eligible": dev.sum(jnp.sum(replay_eligible(ts.policy_replay, args.m_max))),
         })
         for i, t in enumerate(tasks):
-            metrics[f"task/{t}_return"] = fin["returns"][i] / jnp.maximum(episodes, 1)
-            metrics[f"task/{t}_step_reward"] = fin["step_rewards"][i] / (N * T)
+            metrics[f"task/{t}_return"] = finished["returns"][i] / jnp.maximum(episodes, 1)
+            metrics[f"task/{t}_step_reward"] = finished["step_rewards"][i] / (N * T)
         return ts, metrics
 
-    parts = (model_step, policy_step, model_sample, policy_sample, model_update, policy_update, policy, critic, world_model,
-             (np.asarray(low), np.asarray(high)), D)
-    if D > 1:
-        return data_parallel(init, iteration, parts, D)
     if args.num_seeds > 1:  # S independent learners: every leaf gains a leading seed axis
         init, iteration = jax.vmap(init), jax.vmap(iteration)  # init then takes the seeds' keys [S, 2]
-    one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    return Learner(jax.jit(init), jax.jit(iteration, donate_argnums=0), *parts, one,
-                   lambda fn, out_specs=None, **kw: jax.jit(fn, **kw))
+    layer = parallel.data_parallel(init, iteration, SHARDED_FIELDS, D)
+    return Learner(layer.init, layer.iteration, model_step, policy_step, model_sample, policy_sample, model_update,
+                   policy_update, D, layer.sharding, layer.distribute)
 
 
 def seed_state(ts: TrainState, i: int) -> TrainState:
@@ -992,81 +915,14 @@ def seed_state(ts: TrainState, i: int) -> TrainState:
     return jax.tree.map(lambda x: x[i], ts)
 
 
-# =============================================================================================
-# Data parallel over D devices (skip on one device): the iteration above under jax.shard_map
-# =============================================================================================
-AXIS = "data"
-# Split along their leading axis (actors, replay slots); every other TrainState field (params,
-# optimisers, duals, step counters, RNG key) is replicated.
+# Split over devices along their leading axis (actors, replay slots), see `common.parallel`; every
+# other TrainState field (params, optimisers, duals, step counters, RNG key) is replicated. Each
+# device runs N/D actors and holds 1/D of each replay (its own counters, FIFO pointer, random
+# replacement); per step it samples its own B/D eligible items, so the batch is still B, and
+# gradients are averaged, which is one step on the concatenated batch because every loss is a mean
+# over it. K is unchanged, so each trajectory is still drawn ~32 times. An update runs only when
+# every shard holds >= B/D eligible items.
 SHARDED_FIELDS = ("env_state", "ep_return", "ep_length", "model_replay", "policy_replay")
-
-
-def resolve_num_devices(args: Args) -> int:
-    """D: --num-devices, or all visible devices for 0."""
-    return args.num_devices or jax.device_count()
-
-
-def mesh_devices(D: int) -> Devices:
-    """The collectives of D devices on the mesh axis AXIS (JAX's own, inside shard_map).
-
-    Each device runs N/D actors and holds 1/D of each replay (its own counters, FIFO pointer,
-    random replacement); per step it samples its own B/D eligible items, so the batch is still B
-    = D * B/D, and gradients are averaged (`pmean`), which is one step on the concatenated batch
-    because every loss is a mean over it. K is unchanged, so each trajectory is still drawn ~32
-    times. An update runs only when every shard holds >= B/D eligible items."""
-    return Devices(
-        count=D, index=lambda: jax.lax.axis_index(AXIS),
-        own_key=lambda key: jax.random.fold_in(key, jax.lax.axis_index(AXIS)),
-        mean=lambda tree: jax.lax.pmean(tree, AXIS), sum=lambda tree: jax.lax.psum(tree, AXIS),
-        max=lambda x: jax.lax.pmax(x, AXIS), all=lambda ok: jax.lax.pmin(ok.astype(jnp.int32), AXIS) > 0)
-
-
-def state_specs(ts: TrainState) -> TrainState:
-    """The PartitionSpec of every TrainState leaf."""
-    P = jax.sharding.PartitionSpec
-    return TrainState(*[jax.tree.map(lambda _: P(AXIS) if name in SHARDED_FIELDS else P(), v)
-                        for name, v in zip(TrainState._fields, ts)])
-
-
-def _map_replay_counters(ts: TrainState, f) -> TrainState:
-    """Apply f to both replays' size and ptr: globally they are [D] (one per shard), inside
-    shard_map each device sees its [1] slice, and the replay code wants a scalar."""
-    g = lambda r: r._replace(size=f(r.size), ptr=f(r.ptr))  # noqa: E731
-    return ts._replace(model_replay=g(ts.model_replay), policy_replay=g(ts.policy_replay))
-
-
-def data_parallel(init, iteration, parts: tuple, D: int) -> Learner:
-    """The Learner of D devices: the per-device `init` and `iteration` (built with `mesh_devices`)
-    on a one-axis mesh. Parameters, optimiser states, duals and the RNG key are replicated
-    (checkpoints and snapshots store one copy)."""
-    P = jax.sharding.PartitionSpec
-    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:D]), (AXIS,))
-    specs = state_specs(jax.eval_shape(init, jax.random.PRNGKey(0)))
-    sharding = jax.tree.map(lambda p: jax.sharding.NamedSharding(mesh, p), specs)
-
-    def sharded_init(key):
-        # The global state of one device's init, but one replay counter per shard (all empty).
-        return _map_replay_counters(init(key), lambda x: jnp.zeros((D,), x.dtype))
-
-    def distribute(fn, out_specs, **jit_kw):
-        """Jitted global version of a per-device fn(ts, *replicated args) -> (ts, out)."""
-        def local(ts, *a):
-            ts, out = fn(_map_replay_counters(ts, lambda x: x[0]), *a)
-            return _map_replay_counters(ts, lambda x: x[None]), out
-
-        def run(ts, *a):
-            # check_vma=False: MJX's solver is not written for shard_map's replication types; the
-            # replicated outputs are replicated by construction (pmean-ed gradients, shared key).
-            return jax.shard_map(local, mesh=mesh, in_specs=(specs,) + (P(),) * len(a), out_specs=(specs, out_specs),
-                                 check_vma=False)(ts, *a)
-
-        # Explicit output shardings: left to jit, zero-size leaves (unused mjx.Data fields) come
-        # back replicated and no longer match the compiled iteration's input shardings.
-        out = jax.tree.map(lambda p: jax.sharding.NamedSharding(mesh, p), out_specs, is_leaf=lambda x: isinstance(x, P))
-        return jax.jit(run, out_shardings=(sharding, out), **jit_kw)
-
-    return Learner(jax.jit(sharded_init, out_shardings=sharding), distribute(iteration, P(), donate_argnums=0),
-                   *parts, sharding, distribute)
 
 
 # =============================================================================================
@@ -1092,7 +948,7 @@ def validate_args(args: Args) -> None:
         raise ValueError(f"--episode-length must be positive, got {args.episode_length}")
     if args.num_devices < 0:
         raise ValueError(f"--num-devices must be >= 0 (0: all visible), got {args.num_devices}")
-    d = resolve_num_devices(args)
+    d = parallel.num_devices(args.num_devices)
     for name in ["num_envs", "batch_size", "model_replay_size", "policy_replay_size"]:
         if getattr(args, name) % d:
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)} is not divisible by "
@@ -1131,25 +987,24 @@ def make_env(args: Args):
 
 
 # Fields of `Args` that do not change the compiled computation (logging, saving, run length).
-_NOT_COMPUTATION = set(RUN_LENGTH_FLAGS) | set(EVAL_FLAGS) | {"exp_name", "seed", "run_root", "resume", "wandb_project_name",
-                                             "wandb_entity", "snapshot_every_episodes"}
-_LEARNERS: dict = {}  # computation config -> (env, Learner): runs in one process compile once
+NOT_COMPUTATION = (*common.NOT_COMPUTATION, *RUN_LENGTH_FLAGS, *EVAL_FLAGS, "snapshot_every_episodes")
+
+
+@common.cached_per_computation(NOT_COMPUTATION)
+def _get_learner(args: Args):
+    env = make_env(args)
+    return env, make_learner(args, env)
 
 
 def get_learner(args: Args):
     """(env, Learner) for `args`, reused across runs of one process with the same computation."""
-    args = dataclasses.replace(args, num_devices=resolve_num_devices(args))  # 0 and the visible count: one learner
-    key = json.dumps({k: v for k, v in dataclasses.asdict(args).items() if k not in _NOT_COMPUTATION}, sort_keys=True)
-    if key not in _LEARNERS:
-        env = make_env(args)
-        _LEARNERS[key] = (env, make_learner(args, env))
-    return _LEARNERS[key]
+    return _get_learner(dataclasses.replace(args, num_devices=parallel.num_devices(args.num_devices)))
 
 
 def args_from_config(config: dict, where: str) -> Args:
     """The Args of a saved run config (config.json or a bank's, read from `where`): one-line
     ValueErrors for a key Args lacks or a value of the wrong type (`common.config_args`)."""
-    return common.config_args(Args, upgrade_config(config), where, "selmo_mjx.py")
+    return common.config_args(Args, config, where, "selmo_mjx.py")
 
 
 @functools.lru_cache(maxsize=None)
@@ -1174,7 +1029,7 @@ def evaluate_snapshots(env, obs_bounds, params, key, num_rollouts: int, snapshot
 
 def evaluate_run(run_dir: str, args: Args) -> dict:
     """Evaluate a run's whole bank: writes timeline.csv/png, behaviour.csv, behaviour_map.png (and videos) into run_dir."""
-    bank = load_bank(os.path.join(run_dir, "bank"))
+    bank = common.load_bank(os.path.join(run_dir, "bank"))
     saved = dataclasses.replace(args_from_config(bank.config, os.path.join(run_dir, "bank")),
                                 num_devices=0)  # evaluation runs on one device
     env, _ = get_learner(saved)  # the training run's env object: its compiled evaluator is reused
@@ -1195,34 +1050,21 @@ def train(args: Args, progress: bool = True) -> str:
     until every seed has reached --total-episodes; each directory resumes as a one-seed run.
     SIGINT or SIGTERM stops the run after the iteration in flight, with a checkpoint, and raises
     common.Stopped."""
-    from tqdm import tqdm
-
     resuming = args.resume is not None
     if resuming:  # every check a resume can fail, before anything is built: seconds, not a compile
-        args = common.resumed_args(args, "selmo_mjx.py", RESUMABLE, upgrade_config)
+        args = common.resumed_args(args, "selmo_mjx.py", RESUMABLE)
         step, meta = common.checkpoint_to_resume(args.resume, "selmo_mjx.py")
         common.bank_check(os.path.join(args.resume, "bank"), meta["bank_count"])
     else:
         common.check_run_root(args.run_root)
     validate_args(args)
     # The resolved device count goes into config.json: the replay shards fix it for resumes.
-    args = dataclasses.replace(args, num_devices=resolve_num_devices(args))
+    args = dataclasses.replace(args, num_devices=parallel.num_devices(args.num_devices))
     env, learner = get_learner(args)  # unknown env / bad override -> ValueError from envs
     # Each seed as a run of its own: its config (what a resume of its directory reads) and bank.
     S = args.num_seeds
-    seed_args = [dataclasses.replace(args, seed=args.seed + i, num_seeds=1) for i in range(S)]
-    if resuming:
-        run_dirs = [args.resume]
-    else:
-        stamp = int(time.time())
-        run_dirs = [os.path.join(args.run_root, f"{args.env}__{args.exp_name}__{a.seed}__{stamp}") for a in seed_args]
-        for run_dir in run_dirs:
-            if os.path.exists(run_dir):
-                raise ValueError(f"run directory {run_dir} exists; wait a second or change --exp-name")
-        for run_dir, a in zip(run_dirs, seed_args):
-            os.makedirs(run_dir)
-            common.write_run_config(run_dir, a)
-    configs = [{k: v for k, v in dataclasses.asdict(a).items() if k != "resume"} for a in seed_args]
+    seed_args = common.per_seed(args)
+    run_dirs = [args.resume] if resuming else common.new_run_dirs(args, seed_args)
     bank_paths = [os.path.join(d, "bank") for d in run_dirs]
     k_model, k_policy = learner_steps(args)
     one_seed = (lambda ts, i: ts) if S == 1 else seed_state  # noqa: E731
@@ -1237,29 +1079,16 @@ def train(args: Args, progress: bool = True) -> str:
         common.bank_truncate(bank_paths[0], hosts[0]["bank_count"])  # drop snapshots taken after that checkpoint
         common.write_run_config(args.resume, args)  # with the flags this resume changed, for the next one
     else:
-        for path, config in zip(bank_paths, configs):
-            common.bank_create(path, args.env, env.observation_bounds, config, common.code_version(__file__))
+        for path, a in zip(bank_paths, seed_args):
+            common.bank_create(path, args.env, env.observation_bounds, common.run_config(a),
+                               common.code_version(__file__))
 
-    cleanup = contextlib.ExitStack()  # undone in reverse order however the run ends
-    with cleanup:
-        if args.track:
-            cleanup.callback(common.start_wandb(args, run_dirs[0], configs[0]))
-        writers = [common.summary_writer(d) for d in run_dirs]
-        cleanup.callback(lambda: [w.close() for w in writers])  # the writers of the moment (`checkpoint` replaces them)
-        if not resuming:
-            together = f" (trained in one process with seeds {[a.seed for a in seed_args]})" if S > 1 else ""
-            for w, config in zip(writers, configs):
-                w.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
-                    f"|{k}|{v}|" for k, v in config.items()) + together)
+    with common.session(seed_args, run_dirs, "selmo_mjx.py", resuming, progress) as run:
         # What an iteration takes, for eta_max and the line a stop signal prints: on a CPU the estimate
         # until an iteration that ran the learner reports (a small run's first ones wait for data).
         estimate = (S * common.cpu_iteration_s(args.env, args.num_envs, args.traj_len, k_model + k_policy, args.batch_size)
                     if jax.default_backend() == "cpu" else None)
-        started, iteration_s = [False], [estimate]
-        stop_signal, undo_signals = common.stop_on_signals(
-            lambda name: common.stop_notice(name, started[0], iteration_s[0]))
-        cleanup.callback(undo_signals)
-
+        run.iteration_s = estimate
         if progress:  # compiling takes ~1 min on a GPU and several on a CPU: say so before the wait
             size = f"{args.num_envs} actors x {args.traj_len} steps, {k_model} model + {k_policy} policy steps"
             print(f"run director{'y' if S == 1 else 'ies'}: {', '.join(run_dirs)}\ncompiling one iteration ("
@@ -1267,12 +1096,9 @@ def train(args: Args, progress: bool = True) -> str:
             if jax.default_backend() == "cpu":  # an iteration is minutes here: say how many before the first
                 print(cpu_expectation(args, env.episode_length, k_model, k_policy, hosts[0]["iteration"],
                                       hosts[0]["episodes"]), flush=True)
-        t0 = time.time()
-        iteration_fn = learner.iteration.lower(ts).compile()  # compile once, outside the timed loop
-        for w in writers:
-            w.add_scalar("perf/compile_s", time.time() - t0, hosts[0]["iteration"])
+        iteration_fn = run.compiled(learner.iteration, ts, step=hosts[0]["iteration"])
         if progress:
-            print(f"compiled in {time.time() - t0:.0f} s", flush=True)
+            print(f"compiled in {run.compile_s:.0f} s", flush=True)
 
         def snapshot(ts, i):
             host = hosts[i]
@@ -1284,24 +1110,17 @@ def train(args: Args, progress: bool = True) -> str:
                 res = evaluate_snapshots(env, env.observation_bounds, params, keys[i], args.eval_rollouts,
                                          snapshot_chunk=1)
                 for t in env.task_names:
-                    writers[i].add_scalar(f"timeline/{t}_return", float(res[f"{t}_mean"][0]), host["episodes"])
-                writers[i].add_scalar("timeline/episode_length", float(res["length_mean"][0]), host["episodes"])
-
-        last_checkpoint = [time.time()]  # wall clock of the last checkpoint (or the start), for --checkpoint-every-s
+                    run.writers[i].add_scalar(f"timeline/{t}_return", float(res[f"{t}_mean"][0]), host["episodes"])
+                run.writers[i].add_scalar("timeline/episode_length", float(res["length_mean"][0]), host["episodes"])
 
         def checkpoint(ts):
-            for i, run_dir in enumerate(run_dirs):
-                writers[i] = common.flush_writer(writers[i])  # the curves reach at least as far as the checkpoint
-                common.save_checkpoint(run_dir, hosts[i]["iteration"], one_seed(ts, i), hosts[i])
-            last_checkpoint[0] = time.time()
+            run.checkpoint(hosts[0]["iteration"], ((one_seed(ts, i), hosts[i]) for i in range(S)))
 
         def episodes_done() -> int:  # the bar's count: every seed's episodes, each up to --total-episodes
             return sum(min(h["episodes"], args.total_episodes) for h in hosts)
 
         # The bar shows at once what runs until the first iteration reports (minutes on a CPU).
-        bar = tqdm(total=S * args.total_episodes, initial=episodes_done(), unit="ep", disable=not progress,
-                   dynamic_ncols=True)
-        cleanup.callback(bar.close)
+        bar = run.progress_bar(S * args.total_episodes, episodes_done(), unit="ep")
         if hosts[0]["last_snapshot_episodes"] < 0:
             bar.set_postfix_str("evaluating the initial policy" if args.eval_every_snapshots else "saving the initial policy")
             for i in range(S):
@@ -1314,22 +1133,18 @@ def train(args: Args, progress: bool = True) -> str:
                     or 0 < args.max_iterations <= hosts[0]["iteration"])
 
         def done() -> bool:
-            return finished() or 0 < args.stop_after_s <= time.time() - t_invocation or bool(stop_signal())
+            return finished() or 0 < args.stop_after_s <= time.time() - t_invocation or bool(run.stop_signal())
 
         start_iteration = hosts[0]["iteration"]
         learning = [0.0, 0]  # seconds and count of this invocation's iterations that ran the learner
         bar.set_postfix_str(f"iteration {start_iteration + 1} running")
-        if progress:
-            cleanup.callback(common.keep_redrawing(bar))
-        cleanup.callback(common.quiet_third_party(os.path.join(run_dirs[0], common.THIRD_PARTY_LOG)))
-        started[0] = True
+        run.started = True
         while not done():
             t_start = time.time()
             ts, all_metrics = iteration_fn(ts)
             all_metrics = jax.device_get(all_metrics)  # the one host round trip of an iteration
             dt = time.time() - t_start
-            sps = S * args.num_envs * args.traj_len / dt  # throughput of the whole process, the number a user compares
-            for i, (host, writer) in enumerate(zip(hosts, writers)):
+            for i, (host, writer) in enumerate(zip(hosts, run.writers)):
                 metrics = all_metrics if S == 1 else {k: v[i] for k, v in all_metrics.items()}
                 host["iteration"] += 1
                 host["episodes"] += int(round(float(metrics["charts/episodes_this_iter"])))
@@ -1340,43 +1155,40 @@ def train(args: Args, progress: bool = True) -> str:
                     writer.add_scalar(k, float(v), it)
                 writer.add_scalar("charts/episodes", host["episodes"], it)
                 writer.add_scalar("charts/env_steps", host["env_steps"], it)
-                # Each learner's own rate: their sum is neither one's.
-                model_ups, policy_ups = float(metrics["perf/model_updates"]) / dt, float(metrics["perf/policy_updates"]) / dt
-                writer.add_scalar("perf/env_steps_per_s", sps, it)
-                writer.add_scalar("perf/model_updates_per_s", model_ups, it)
-                writer.add_scalar("perf/policy_updates_per_s", policy_ups, it)
-                writer.add_scalar("perf/iteration_s", dt, it)
                 every = args.snapshot_every_episodes
                 if host["episodes"] // every > max(host["last_snapshot_episodes"], 0) // every:
                     snapshot(ts, i)
-            if common.checkpoint_due(it, args.checkpoint_every, time.time() - last_checkpoint[0],
-                                     args.checkpoint_every_s) and not done():
+            # Each learner's own rate (their sum is neither one's), of the whole process (all seeds).
+            model_updates = float(np.sum(all_metrics["perf/model_updates"]))
+            policy_updates = float(np.sum(all_metrics["perf/policy_updates"]))
+            run.log_perf(it, dt, S * args.num_envs * args.traj_len, model_updates=model_updates,
+                         policy_updates=policy_updates)
+            if run.checkpoint_due(it) and not done():
                 checkpoint(ts)
             bar.update(episodes_done() - bar.n)
-            if float(np.sum(all_metrics["perf/model_updates"])):
+            if model_updates:
                 learning = [learning[0] + dt, learning[1] + 1]
-            iteration_s[0] = learning[0] / learning[1] if learning[1] else estimate or dt
+            run.iteration_s = learning[0] / learning[1] if learning[1] else estimate or dt
             # tqdm's ETA assumes this iteration's episode count, far too many while OP3 still falls;
             # the bound assumes full-length episodes from now on.
             iterations_left = math.ceil(max(args.total_episodes - min(h["episodes"] for h in hosts), 0)
                                         * env.episode_length / (args.num_envs * args.traj_len))
             first = all_metrics if S == 1 else {k: v[0] for k, v in all_metrics.items()}
             bar.set_postfix(it=it, ep_len=f"{float(first['charts/episode_length']):.0f}",
-                            r_cur=f"{float(first['curiosity/reward_mean']):.3f}", sps=f"{sps:.0f}",
-                            ups=f"{model_ups:.0f}+{policy_ups:.0f}",
-                            eta_max=tqdm.format_interval(iterations_left * iteration_s[0]))
+                            r_cur=f"{float(first['curiosity/reward_mean']):.3f}",
+                            sps=f"{S * args.num_envs * args.traj_len / dt:.0f}",
+                            ups=f"{model_updates / dt:.0f}+{policy_updates / dt:.0f}",
+                            eta_max=bar.format_interval(iterations_left * run.iteration_s))
         if hosts[0]["iteration"] != start_iteration or not resuming:
             checkpoint(ts)
-    if stop_signal():
-        raise common.Stopped(stop_signal(), hosts[0]["iteration"], f"python selmo_mjx.py --resume {run_dirs[0]}"
-                             + (f" (and each of {', '.join(run_dirs[1:])})" if S > 1 else ""))
+    run.raise_if_stopped(hosts[0]["iteration"])
     if args.evaluate_at_end and finished():  # a --stop-after-s chunk of a longer run is not the end
         for run_dir, a in zip(run_dirs, seed_args):
             evaluate_run(run_dir, a)
     return run_dirs[0]
 
 
-# A run small enough to watch on a CPU; JACO at 32 envs, below the size that hangs (README, Known problem).
+# A run small enough to watch on a CPU; JACO at 32 envs, below the size that hangs (docs/troubleshooting.md).
 QUICK_LOOK = dict(num_envs=64, total_episodes=2000, model_replay_size=4096, policy_replay_size=4096)
 QUICK_LOOK_ENVS = {"jaco": 32}
 
@@ -1391,7 +1203,7 @@ def cpu_expectation(args: Args, episode_length: int, k_model: int, k_policy: int
         iterations = min(iterations, max(args.max_iterations - iterations_done, 0))
     quick = {**QUICK_LOOK, "num_envs": QUICK_LOOK_ENVS.get(args.env, QUICK_LOOK["num_envs"])}
     q = Args(env=args.env, **quick)
-    hang = ("; JACO above 32 envs has hung on 2 cores (README, Known problem)"
+    hang = ("; JACO above 32 envs has hung on 2 cores (docs/troubleshooting.md)"
             if args.env == "jaco" and args.num_envs > 32 else "")
     return common.cpu_expectation(
         f"selmo_mjx.py --env {args.env}", iterations, quick, hang,

@@ -26,7 +26,6 @@ from common.logs import THIRD_PARTY_LOG, closed_loop_reports_to, quiet_third_par
 
 
 CHECKPOINTS = "checkpoints"
-OLD_SACX_CHECKPOINT = "checkpoint.msgpack"  # sacx_mjx.py's format before the orbax one
 
 
 class CheckpointError(ValueError):
@@ -109,9 +108,6 @@ def save_checkpoint(run_dir: str, step: int, state: Any, meta: dict) -> None:
 
 def latest_checkpoint(run_dir: str, script: str) -> int:
     """The newest complete checkpoint step of `run_dir`; a one-line CheckpointError if none."""
-    if os.path.exists(os.path.join(run_dir, OLD_SACX_CHECKPOINT)) and not os.path.isdir(os.path.join(run_dir, CHECKPOINTS)):
-        raise CheckpointError(f"{run_dir}/{OLD_SACX_CHECKPOINT} was written by the old checkpoint format of "
-                              f"{script}, which this version no longer reads; start the run again without --resume")
     if not os.path.isdir(os.path.join(run_dir, CHECKPOINTS)):
         raise CheckpointError(no_checkpoint_message(run_dir, script))
     with _ckpt_manager(run_dir, create=False) as mgr:
@@ -186,8 +182,11 @@ def restore_checkpoint(run_dir: str, template: Any, script: str, step: int | Non
         restore_logs()
     stored = [out["state"][k] for k in abstract]
     meta = dict(out["meta"])
-    checksums = meta.pop("checksums", None)  # None: an rhpo_mjx.py checkpoint from before they were stored
-    if checksums is not None and [int(c) for c in jax.device_get(_checksums(stored))] != checksums:
+    checksums = meta.pop("checksums", None)
+    if checksums is None:
+        raise CheckpointError(f"{where} was written by an older version of selmo-mjx (without leaf checksums), which "
+                              "this one does not continue: start a new run")
+    if [int(c) for c in jax.device_get(_checksums(stored))] != checksums:
         raise _damaged(where, "checksum mismatch")
     # Zero-size leaves: the template's own, or new ones placed like the rest (all committed to a
     # device, so that a jitted function called with the restored state does not compile anew).

@@ -75,6 +75,8 @@ def check_run_root(run_root: str) -> None:
 
 CONFIG_JSON = "config.json"
 """The flags a run was started with, in its run directory; what --resume continues with."""
+CONFIG_VERSION = 2
+"""Stamped on every config (`run_config`): one of an older version of selmo-mjx, or unstamped, is not continued."""
 
 
 def _type_name(hint: Any) -> str:
@@ -110,31 +112,52 @@ def _typed(value: Any, hint: Any) -> Any:
     raise TypeError(f"not {_type_name(hint)}")
 
 
+def run_config(args: Any) -> dict:
+    """The flags of `args` (`resume` left out), stamped with the script that wrote them and CONFIG_VERSION."""
+    module = sys.modules[type(args).__module__]  # `__main__` when the script runs as one
+    flags = {k: v for k, v in dataclasses.asdict(args).items() if k != "resume"}
+    return {"written_by": os.path.basename(module.__file__), "config_version": CONFIG_VERSION, **flags}
+
+
 def config_args(cls: type, config: Mapping[str, Any], where: str, script: str) -> Any:
-    """`cls(**config)`, each value checked against its field's type; a one-line ValueError naming
-    `where` (the file it came from) for a key that `cls` lacks or a value of the wrong type."""
+    """`cls(**flags)` of a `run_config`, each value checked against its field's type; a one-line
+    ValueError naming `where` (the file it came from) for a config of an older version or another
+    script, a key that `cls` lacks or misses, and a value of the wrong type."""
     import typing
+
+    config = dict(config)
+    written_by, version = config.pop("written_by", None), config.pop("config_version", None)
+    if version != CONFIG_VERSION:
+        raise ValueError(f"{where} was written by {'an older' if (version or 0) < CONFIG_VERSION else 'a newer'} "
+                         f"version of selmo-mjx, which this one does not continue: start a new run")
+    if written_by != script:
+        raise ValueError(f"{where} was written by {written_by}, not {script}: use {written_by}")
+
+    def damaged(problem: str) -> ValueError:
+        return ValueError(f"{where} is damaged: {problem}; correct it (the run logged its flags to TensorBoard as "
+                          "text) or start a new run")
 
     types_of = typing.get_type_hints(cls)
     hints = {f.name: types_of[f.name] for f in dataclasses.fields(cls)}
     unknown = sorted(set(config) - set(hints))
     if unknown:
-        raise ValueError(f"{where} was not written by {script}: it sets {', '.join(unknown[:4])}"
-                         f"{' and more' if len(unknown) > 4 else ''}, which {script} does not know; "
-                         "use the script that wrote it")
+        raise damaged(f"it sets {', '.join(unknown[:4])}{' and more' if len(unknown) > 4 else ''}, which {script} "
+                      "does not know")
     values = {}
     for name, value in config.items():
         try:
             values[name] = _typed(value, hints[name])
         except TypeError:
-            raise ValueError(f"{where} is damaged: {name} is {value!r}, not of type {_type_name(hints[name])}; correct it "
-                             "(the run logged its flags to TensorBoard as text) or start a new run") from None
+            raise damaged(f"{name} is {value!r}, not of type {_type_name(hints[name])}") from None
+    missing = [name for name in hints if name not in values and name != "resume"]  # a config never holds resume
+    if missing:
+        raise damaged(f"it lacks {', '.join(missing[:4])}{' and more' if len(missing) > 4 else ''}")
     return cls(**values)
 
 
-def read_run_config(run_dir: str, cls: type, script: str, upgrade: Callable[[dict], dict] = dict) -> Any:
-    """The `cls` that `run_dir`/CONFIG_JSON holds (`config_args`), after `upgrade` has filled in
-    what older runs lack; one-line ValueErrors that name the file and what to do."""
+def read_run_config(run_dir: str, cls: type, script: str) -> Any:
+    """The `cls` that `run_dir`/CONFIG_JSON holds (`config_args`); one-line ValueErrors that name
+    the file and what to do."""
     path = os.path.join(run_dir, CONFIG_JSON)
     if not os.path.isfile(path):
         raise ValueError(f"{run_dir} has no {CONFIG_JSON}: pass a run directory that {script} wrote")
@@ -147,25 +170,23 @@ def read_run_config(run_dir: str, cls: type, script: str, upgrade: Callable[[dic
     if not isinstance(config, dict):
         raise ValueError(f"{path} is damaged (a JSON {type(config).__name__}, not the run's flags); restore it from a "
                          "copy (the run logged its flags to TensorBoard as text) or start a new run")
-    return config_args(cls, upgrade(config), path, script)
+    return config_args(cls, config, path, script)
 
 
 def write_run_config(run_dir: str, args: Any) -> None:
-    """`args` as `run_dir`/CONFIG_JSON (atomic; `resume` left out): what the run is, and what a
-    later resume continues with, the flags that an earlier resume changed included."""
-    config = dataclasses.asdict(dataclasses.replace(args, resume=None))
-    atomic_write_text(os.path.join(run_dir, CONFIG_JSON), json.dumps(config, indent=2))
+    """`run_config(args)` as `run_dir`/CONFIG_JSON (atomic): what the run is, and what a later resume
+    continues with, the flags that an earlier resume changed included."""
+    atomic_write_text(os.path.join(run_dir, CONFIG_JSON), json.dumps(run_config(args), indent=2))
 
 
-def resumed_args(args: Any, script: str, resumable: Sequence[str], upgrade: Callable[[dict], dict] = dict) -> Any:
+def resumed_args(args: Any, script: str, resumable: Sequence[str]) -> Any:
     """What a resume of `args.resume` runs: its CONFIG_JSON (`read_run_config`), with the
     `resumable` fields of `args`."""
-    saved = read_run_config(args.resume, type(args), script, upgrade)
+    saved = read_run_config(args.resume, type(args), script)
     return dataclasses.replace(saved, resume=args.resume, **{k: getattr(args, k) for k in resumable})
 
 
-def parse_args(cls: type, argv: Sequence[str] | None, script: str, resumable: Sequence[str],
-               upgrade: Callable[[dict], dict] = dict) -> Any:
+def parse_args(cls: type, argv: Sequence[str] | None, script: str, resumable: Sequence[str]) -> Any:
     """The `cls` of a command line (tyro; `argv` None: sys.argv). With `--resume RUN` the run's
     CONFIG_JSON gives the defaults: a flag not given keeps the run's value, and a flag given, even
     at its default value, replaces it where it is in `resumable`; any other flag given is ignored,
@@ -173,7 +194,7 @@ def parse_args(cls: type, argv: Sequence[str] | None, script: str, resumable: Se
     args = tyro.cli(cls, args=argv)
     if args.resume is None:
         return args
-    saved = read_run_config(args.resume, cls, script, upgrade)
+    saved = read_run_config(args.resume, cls, script)
     given = tyro.cli(cls, args=argv, default=dataclasses.replace(saved, resume=args.resume))
     kept = {}
     for f in dataclasses.fields(cls):

@@ -112,11 +112,11 @@ def write_file_digests(folder: str | os.PathLike) -> None:
 
 
 def file_digest_problem(folder: str | os.PathLike) -> str | None:
-    """None if every file that `folder/FILE_DIGESTS` lists has its recorded size and sha256 (or
-    there is no such list, as in folders written before it existed); else what is wrong, briefly."""
+    """None if every file that `folder/FILE_DIGESTS` lists has its recorded size and sha256; else
+    what is wrong, briefly (the list itself missing too)."""
     path = os.path.join(str(folder), FILE_DIGESTS)
     if not os.path.exists(path):
-        return None
+        return f"{FILE_DIGESTS} missing"
     try:
         with open(path) as f:
             files = json.load(f)

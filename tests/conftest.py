@@ -9,8 +9,8 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 # Importing envs adds --xla_cpu_use_fusion_emitters=false where this jaxlib knows the flag: XLA's
-# CPU fusion emitters blow up with kinematic-chain depth (an 8-hinge MJX chain: 826 ms vs 1.5 ms
-# per step, DESIGN.md), and the robots here are such chains. Neither import creates a JAX backend,
+# CPU fusion emitters blow up with kinematic-chain depth (an 8-hinge MJX chain steps hundreds of
+# times slower), and the robots here are such chains. Neither import creates a JAX backend,
 # so flags added here still apply.
 import envs  # noqa: E402
 

@@ -395,7 +395,7 @@ def test_file_digests_find_a_truncated_changed_or_missing_file(tmp_path):
     (folder / "state" / "d").mkdir(parents=True)
     (folder / "state" / "d" / "a").write_bytes(b"x" * 1000)
     (folder / "meta").write_text("{}")
-    assert common.file_digest_problem(folder) is None  # no list (a checkpoint from before): nothing to check
+    assert common.file_digest_problem(folder) == "files.sha256.json missing"
     common.write_file_digests(folder)
     assert common.file_digest_problem(folder) is None
     os.truncate(folder / "state" / "d" / "a", 500)
@@ -421,32 +421,30 @@ def test_checkpoint_round_trip_from_shapes_and_what_it_refuses(tmp_path):
     assert common.latest_checkpoint(run, "x_mjx.py") == 5
     with pytest.raises(common.CheckpointError, match="does not match this config|from another config"):
         common.restore_checkpoint(run, {**state, "a": jnp.zeros(4)}, "x_mjx.py")
-    # rhpo_mjx.py's checkpoints from before the leaf checksums (and their file digests) still restore
+    # a checkpoint without its file digests is refused before orbax reads it
     folder = os.path.join(run, "checkpoints", "5")
+    os.remove(os.path.join(folder, common.FILE_DIGESTS))
+    with pytest.raises(common.CheckpointError, match=r"checkpoints/5 is damaged \(files.sha256.json missing\)") as e:
+        common.restore_checkpoint(run, state, "x_mjx.py")
+    assert "\n" not in str(e.value)
+    # one of an older version, without leaf checksums: one line that says so
     with open(os.path.join(folder, "meta", "metadata")) as f:
         old = {k: v for k, v in json.load(f).items() if k != "checksums"}
     with open(os.path.join(folder, "meta", "metadata"), "w") as f:
         json.dump(old, f)
-    os.remove(os.path.join(folder, common.FILE_DIGESTS))
-    assert common.restore_checkpoint(run, state, "x_mjx.py")[1] == {"iteration": 5}
+    with pytest.raises(common.CheckpointError, match="was written by an older version of selmo-mjx .*start a new run"):
+        common.restore_checkpoint(run, state, "x_mjx.py", step=5)
     # values that orbax reads back without complaint but that differ from what was saved (here the
-    # recorded checksums are off instead, and the file digests gone): the leaf checksums catch it
+    # recorded checksums are off instead; `step` given, so the file digests are not checked): the
+    # leaf checksums catch it
     common.save_checkpoint(run, 6, state, {"iteration": 6})
     folder = os.path.join(run, "checkpoints", "6")
     with open(os.path.join(folder, "meta", "metadata")) as f:
         meta6 = json.load(f)
     with open(os.path.join(folder, "meta", "metadata"), "w") as f:
         json.dump({**meta6, "checksums": [c + 1 for c in meta6["checksums"]]}, f)
-    os.remove(os.path.join(folder, common.FILE_DIGESTS))
     with pytest.raises(common.CheckpointError, match="checksum mismatch"):
-        common.restore_checkpoint(run, state, "x_mjx.py")
-    # sacx_mjx.py's old single-file format: one line that says so
-    old_run = tmp_path / "old_sacx"
-    old_run.mkdir()
-    (old_run / common.OLD_SACX_CHECKPOINT).write_bytes(b"msgpack")
-    with pytest.raises(common.CheckpointError, match="written by the old checkpoint format of sacx_mjx.py") as e:
-        common.restore_checkpoint(str(old_run), state, "sacx_mjx.py")
-    assert "\n" not in str(e.value)
+        common.restore_checkpoint(run, state, "x_mjx.py", step=6)
 
 
 def test_quiet_third_party_moves_warnings_to_a_file_and_keeps_errors(tmp_path):
@@ -517,12 +515,18 @@ def test_run_config_is_checked_and_each_refusal_names_its_file(tmp_path):
             (json.dumps({**config, "aux": [1]}), f"{path} is damaged: aux is [1], not of type tuple[str, ...]"),
             (json.dumps({**config, "schedule": "sacz"}), f"{path} is damaged: schedule is 'sacz', not of type Literal"),
             (json.dumps({**config, "episode_length": True}), f"{path} is damaged: episode_length is True, not of type int"),
-            (json.dumps({**config, "env_config": [], "eta_r": 1}), f"{path} was not written by sacx_mjx.py: it sets "
-                                                                   "env_config, eta_r, which sacx_mjx.py does not know")]:
+            (json.dumps({**config, "env_config": [], "eta_r": 1}), f"{path} is damaged: it sets env_config, eta_r, which "
+                                                                   "sacx_mjx.py does not know; correct it"),
+            (json.dumps({k: v for k, v in config.items() if k != "aux"}), f"{path} is damaged: it lacks aux; correct it"),
+            (json.dumps({k: v for k, v in config.items() if k != "config_version"}),
+             f"{path} was written by an older version of selmo-mjx, which this one does not continue: start a new run")]:
         path.write_text(text)
         with pytest.raises(ValueError) as e:
             common.read_run_config(str(run), sacx_mjx.Args, "sacx_mjx.py")
         assert str(e.value).startswith(message) and "\n" not in str(e.value), str(e.value)
+    path.write_text(json.dumps(config))
+    with pytest.raises(ValueError, match=f"^{path} was written by sacx_mjx.py, not rhpo_mjx.py: use sacx_mjx.py$"):
+        common.read_run_config(str(run), sacx_mjx.Args, "rhpo_mjx.py")
     with pytest.raises(ValueError, match=f"^{tmp_path} has no config.json: pass a run directory that sacx_mjx.py wrote"):
         common.read_run_config(str(tmp_path), sacx_mjx.Args, "sacx_mjx.py")
 

@@ -140,6 +140,7 @@ def test_the_args_the_copies_read_default_alike():
     """The MPO settings the copies share start from the same acme defaults, except where a file
     says why not (SelMo's stddev bound and dual, README "Choices and deviations")."""
     shared = ("discount", "num_action_samples", "epsilon", "epsilon_mean", "init_log_temperature", "init_log_alpha_mean",
+              "grad_norm_clip", "eval_rollouts",
               "action_penalization", "epsilon_penalty", "target_update_period", "policy_lr", "critic_lr", "dual_lr")
     sel = dataclasses.asdict(selmo_mjx.Args())
     for mod in (rhpo_mjx, sacx_mjx):

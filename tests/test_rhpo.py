@@ -149,19 +149,19 @@ def test_interval_sampling():
     episodes = np.arange(0, 3001, 100)
     picks = set()
     for seed in range(6):
-        idx = rh.select_snapshots(episodes, (1000, 2000), 5, seed)
+        idx = rh.interval_skill_indices(episodes, (1000, 2000), 5, seed)
         assert len(set(idx.tolist())) == 5 and np.all(np.diff(idx) > 0)
         assert np.all((episodes[idx] >= 1000) & (episodes[idx] < 2000))
         picks.add(tuple(idx))
-        np.testing.assert_array_equal(idx, rh.select_snapshots(episodes, (1000, 2000), 5, seed))  # seeded
+        np.testing.assert_array_equal(idx, rh.interval_skill_indices(episodes, (1000, 2000), 5, seed))  # seeded
     assert len(picks) > 1
     with pytest.raises(ValueError, match="too short"):
-        rh.select_snapshots(episodes, (2000, 4000), 5, 0)
+        rh.interval_skill_indices(episodes, (2000, 4000), 5, 0)
     with pytest.raises(ValueError, match="too short"):
-        rh.select_snapshots(episodes, (5000, 6000), 5, 0, allow_partial=True)
-    assert len(rh.select_snapshots(episodes, (2000, 4000), 5, 0, allow_partial=True)) == 5
+        rh.interval_skill_indices(episodes, (5000, 6000), 5, 0, allow_partial=True)
+    assert len(rh.interval_skill_indices(episodes, (2000, 4000), 5, 0, allow_partial=True)) == 5
     with pytest.raises(ValueError, match="3 snapshots in"):
-        rh.select_snapshots(episodes, (2500, 2800), 5, 0)
+        rh.interval_skill_indices(episodes, (2500, 2800), 5, 0)
 
 
 def _write_bank(path, env="jaco", n=31, spacing=100):
@@ -279,7 +279,7 @@ def test_resume_of_a_run_without_a_checkpoint_says_what_happened(tmp_path):
 def _tiny(tmp_path, bank, **kw):
     base = dict(env="jaco", task="lift_red", bank=bank, phase="early", early=(0, 1000), num_skills=2,
                 run_root=str(tmp_path), episode_length=8, num_envs=2, traj_len=4, replay_size=16, batch_size=2,
-                samples_per_insert=2.0, learning_starts=2, total_env_steps=32, eval_every=2, eval_rollouts=2,
+                samples_per_insert=2.0, learning_starts=2, total_env_steps=32, eval_every=16, eval_rollouts=2,
                 checkpoint_every=1, **TINY_NETS)
     base.update(kw)
     return rh.Args(**base)
@@ -290,8 +290,8 @@ def _final_state(run_dir):
     args = common.read_run_config(run_dir, rh.Args, "rhpo_mjx.py")  # the config a resume of it runs
     env = rh.make_env(args)
     skills = rh.load_skills(args, OBS, ACT)
-    fns = rh.build(args, rh.make_spec(args, env, skills))
-    template = fns["init"](jax.random.PRNGKey(0)[None], rh.stack_skills([skills]))
+    learner = rh.get_learner(args, rh.make_spec(args, env, skills))[1]
+    template = learner.init(jax.random.PRNGKey(0)[None], rh.stack_skills([skills]))
     state, host = common.restore_checkpoint(run_dir, template, "rhpo_mjx.py")
     return (jax.tree.map(lambda x: x[0], state._replace(env_state=None))._replace(env_state=state.env_state), host), skills
 
@@ -314,7 +314,7 @@ def test_smoke_run_writes_learning_curve(full_run):
     with open(os.path.join(run_dir, "learning_curve.csv")) as f:
         rows = list(csv.DictReader(f))
     assert list(rows[0]) == ["env_steps", "episodes", "eval_return_mean", "eval_return_std", "wall_time"]
-    assert [int(r["env_steps"]) for r in rows] == [8, 16, 32]  # after iteration 1, every 2nd, last
+    assert [int(r["env_steps"]) for r in rows] == [8, 16, 32]  # after iteration 1, each multiple of 16 env steps, last
     assert [int(r["episodes"]) for r in rows] == [0, 2, 4]  # 2 envs x 8-step episodes, 8 steps per iteration
     assert all(math.isfinite(float(r["eval_return_mean"])) for r in rows)
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
@@ -383,7 +383,7 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(al
     130; resumed it ends bit-exactly where `alone` does. A copy taken right after the checkpoint of
     iteration 2 (what a kill -9 there leaves), resumed, has curves without a hole."""
     killed = str(tmp_path / "killed")
-    save, due = common.save_checkpoint, common.checkpoint_due
+    save, due = common.run.save_checkpoint, common.run.checkpoint_due
 
     def save_then_copy(run_dir, step, state, meta):
         save(run_dir, step, state, meta)
@@ -396,8 +396,8 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(al
             time.sleep(0.5)  # for the thread that watches for signals
         return due(iteration, *rest)
 
-    monkeypatch.setattr(common, "save_checkpoint", save_then_copy)
-    monkeypatch.setattr(common, "checkpoint_due", due_then_signal)
+    monkeypatch.setattr(common.run, "save_checkpoint", save_then_copy)
+    monkeypatch.setattr(common.run, "checkpoint_due", due_then_signal)
     argv = [w for k, v in dataclasses.asdict(_tiny(tmp_path, bank, exp_name="sig")).items()
             if v != getattr(rh.Args(), k) for w in common.flag_text(k, v).split()]
     with pytest.raises(SystemExit) as e:
@@ -432,7 +432,7 @@ def test_flags_a_run_ignores_are_named(tmp_path, capsys, monkeypatch):
         rh.main(["--phase", "none", "--bank", "runs/x", "--env", "op4", "--run-root", str(tmp_path)])
     assert capsys.readouterr().err.splitlines()[0] == "rhpo_mjx.py: --bank runs/x is ignored: --phase none uses no skills"
     # a resume's checks answer before anything is built
-    monkeypatch.setattr(rh, "build", lambda *a: pytest.fail("built before the resume checks"))
+    monkeypatch.setattr(rh, "get_learner", lambda *a: pytest.fail("built before the resume checks"))
     run = tmp_path / "no_checkpoint"
     run.mkdir()
     common.write_run_config(str(run), rh.Args(phase="none", exp_name="rhpo_none"))

@@ -146,15 +146,14 @@ def test_each_q_head_learns_its_own_reward():
     }
 
     @jax.jit
-    def train(learner, key):
-        def body(learner, key):
+    def train(mpo, key):
+        def body(mpo, key):
             k1, k2 = jax.random.split(key)
-            return update(learner, sx.replay_sample(replay, k1, args.batch_size), k2)
+            return update(mpo, sx.replay_sample(replay, k1, args.batch_size), k2)
 
-        return jax.lax.scan(body, learner, jax.random.split(key, 300))
+        return jax.lax.scan(body, mpo, jax.random.split(key, 300))
 
-    learner = sx.init_learner(k[3], args, spec)
-    learner, metrics = train(learner, jax.random.PRNGKey(1))
+    mpo, metrics = train(sx.init_mpo(k[3], args, spec), jax.random.PRNGKey(1))
     last = {name: float(v[-20:].mean()) for name, v in metrics.items()}
     # head "a" sees reward 0 everywhere: its targets and values go to 0; "b" sees 1: value 1/(1-0.5)
     assert abs(last["retrace_target/a"]) < 0.1 and abs(last["q/a"]) < 0.1, last
@@ -168,7 +167,7 @@ def _tiny(tmp_path, **kw):
     base = dict(
         env="jaco", task="lift_red", aux=("reach_red", "move_red"), run_root=str(tmp_path),
         num_envs=2, traj_len=5, episode_length=10, replay_size=16, batch_size=2,
-        learner_steps=2, learning_starts=4, total_env_steps=40, schedule_period=5, eval_episodes=2,
+        learner_steps=2, learning_starts=4, total_env_steps=40, schedule_period=5, eval_rollouts=2,
         eval_every=20, checkpoint_every=1, policy_torso=(16,), policy_head=8, critic_torso=(16,),
         critic_head=8, num_action_samples=3, target_update_period=3,
     )
@@ -179,8 +178,8 @@ def _tiny(tmp_path, **kw):
 def _state(run_dir):
     """The checkpoint of one seed's run directory, without the leading seed axis (of size 1)."""
     args = common.read_run_config(run_dir, sx.Args, "sacx_mjx.py")
-    fns = sx.build(sx.graph_key(args))
-    state, meta = common.restore_checkpoint(run_dir, fns["init_state"](jax.random.PRNGKey(0)[None]), "sacx_mjx.py")
+    learner = sx.get_learner(args)[1]
+    state, meta = common.restore_checkpoint(run_dir, learner.init(jax.random.PRNGKey(0)[None]), "sacx_mjx.py")
     return {**jax.tree.map(lambda x: x[0], {k: v for k, v in state.items() if k != "env"}), "env": state["env"]}, meta
 
 
@@ -197,13 +196,14 @@ def test_smoke_run_writes_learning_curve_csv(full_run):
     with open(os.path.join(run_dir, "learning_curve.csv")) as f:
         rows = list(csv.DictReader(f))
     assert list(rows[0]) == ["env_steps", "episodes", "eval_return_mean", "eval_return_std", "wall_time"]
-    assert [int(r["env_steps"]) for r in rows] == [10, 30, 40]  # first iteration, every 20, last
+    assert [int(r["env_steps"]) for r in rows] == [10, 20, 40]  # first iteration, each multiple of 20, last
     assert [int(r["episodes"]) for r in rows] == [0, 2, 4]  # 2 envs x (10-step episodes)
     assert all(math.isfinite(float(r["eval_return_mean"])) for r in rows)
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
 
     state, meta = _state(run_dir)
-    assert meta["iteration"] == 4 and meta["env_steps"] == 40 and meta["args"]["num_seeds"] == 1
+    assert meta["iteration"] == 4 and meta["env_steps"] == 40
+    assert common.read_run_config(run_dir, sx.Args, "sacx_mjx.py").num_seeds == 1  # each seed's is a one-seed run
     data = state["replay"]["data"]
     assert int(state["replay"]["size"]) == 8
     intention = np.asarray(data["intention"])
@@ -214,11 +214,13 @@ def test_smoke_run_writes_learning_curve_csv(full_run):
     done = np.asarray(data["done"])[:8]
     assert np.all(done[:, :4] == 0) and sorted(done[:, 4].tolist()) == [0] * 4 + [1] * 4
     assert np.all(np.asarray(data["terminal"]) == 0)
-    assert int(state["learner"]["steps"]) == 2 * 3  # learning from the second iteration on (4 trajectories)
+    assert int(state["mpo"]["steps"]) == 2 * 3  # learning from the second iteration on (4 trajectories)
 
     # seed 2: its own directory, replay and learning curve
-    state2, meta2 = _state(run_dir.replace("__full__1__", "__full__2__"))
-    assert meta2["args"]["seed"] == 2 and meta2["episodes"] == 4 and [r["env_steps"] for r in meta2["eval_rows"]] == [10, 30, 40]
+    seed2_dir = run_dir.replace("__full__1__", "__full__2__")
+    state2, meta2 = _state(seed2_dir)
+    assert common.read_run_config(seed2_dir, sx.Args, "sacx_mjx.py").seed == 2
+    assert meta2["episodes"] == 4 and [r["env_steps"] for r in meta2["rows"]] == [10, 20, 40]
     assert not np.array_equal(np.asarray(data["action"]), np.asarray(state2["replay"]["data"]["action"]))
 
 
@@ -241,11 +243,11 @@ def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full
     assert meta_b["iteration"] == 4 and meta_b["episodes"] == meta_a["episodes"] == meta_c["episodes"]
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    assert_same_seed(a, c, skip_floats_under=("['learner']",))
+    assert_same_seed(a, c, skip_floats_under=("['mpo']",))
     with open(os.path.join(resumed, "learning_curve.csv")) as f:
         assert [int(r["env_steps"]) for r in csv.DictReader(f)] == [10, 20, 40]
     # three runs of one config, a resume among them: the iteration compiled once
-    assert sx.build(sx.graph_key(dataclasses.replace(args, num_seeds=1)))["iteration"]._cache_size() == 1
+    assert common.run.compiled_count(sx.get_learner(dataclasses.replace(args, num_seeds=1))[1].iteration) == 1
     # a damaged checkpoint is refused with one line that says so
     path = max(glob.glob(os.path.join(resumed, "checkpoints", "4", "state", "**", "d", "*"), recursive=True),
                key=os.path.getsize)
@@ -262,7 +264,7 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(tm
     checkpoint of iteration 2 (what a kill -9 there leaves), resumed, has curves without a hole."""
     alone = sx.train(_tiny(tmp_path / "alone", exp_name="alone"))
     killed = str(tmp_path / "killed")
-    save, due = common.save_checkpoint, common.checkpoint_due
+    save, due = common.run.save_checkpoint, common.run.checkpoint_due
 
     def save_then_copy(run_dir, step, state, meta):
         save(run_dir, step, state, meta)
@@ -275,8 +277,8 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(tm
             time.sleep(0.5)  # for the thread that watches for signals
         return due(iteration, *rest)
 
-    monkeypatch.setattr(common, "save_checkpoint", save_then_copy)
-    monkeypatch.setattr(common, "checkpoint_due", due_then_signal)
+    monkeypatch.setattr(common.run, "save_checkpoint", save_then_copy)
+    monkeypatch.setattr(common.run, "checkpoint_due", due_then_signal)
     argv = [w for k, v in dataclasses.asdict(_tiny(tmp_path, exp_name="sig")).items()
             if v != getattr(sx.Args(), k) for w in common.flag_text(k, v).split()]
     capsys.readouterr()
@@ -327,16 +329,16 @@ def test_bad_input_is_one_line_before_a_run_dir_is_made(tmp_path):
 
 
 def test_resume_of_a_run_without_a_checkpoint_says_what_happened(tmp_path, monkeypatch):
-    monkeypatch.setattr(sx, "build", lambda *a: pytest.fail("built before the resume checks"))
-    with open(tmp_path / "config.json", "w") as f:  # what a run killed before its first checkpoint has
-        json.dump(dataclasses.asdict(sx.Args()), f)
+    monkeypatch.setattr(sx, "get_learner", lambda *a: pytest.fail("built before the resume checks"))
+    common.write_run_config(str(tmp_path), sx.Args())  # what a run killed before its first checkpoint has
     with pytest.raises(SystemExit, match="holds no complete checkpoint: the run stopped before it wrote its first one"):
         sx.main(["--resume", str(tmp_path)])
     with pytest.raises(SystemExit, match="pass a run directory that sacx_mjx.py wrote"):
         sx.main(["--resume", str(tmp_path / "elsewhere")])
-    (tmp_path / "checkpoint.msgpack").write_bytes(b"a run of the msgpack checkpoint format")
-    with pytest.raises(SystemExit, match="checkpoint.msgpack was written by the old checkpoint format of sacx_mjx.py, "
-                                         "which this version no longer reads; start the run again") as e:
+    with open(tmp_path / "config.json", "w") as f:  # a run of an older version: its config has no stamp
+        json.dump({k: v for k, v in dataclasses.asdict(sx.Args()).items() if k != "resume"}, f)
+    with pytest.raises(SystemExit, match="config.json was written by an older version of selmo-mjx, which this one "
+                                         "does not continue: start a new run") as e:
         sx.main(["--resume", str(tmp_path)])
     assert "\n" not in str(e.value)
 

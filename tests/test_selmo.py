@@ -448,7 +448,7 @@ def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
     ptr = int(ts.policy_replay.ptr)
     new = {k: v[ptr:ptr + args.batch_size] for k, v in ts2.policy_replay.data.items()}
     low, high = env.observation_bounds
-    sq = S.world_model_errors(before, learner.world_model, S.normalize_obs(new["obs"], low, high), new["action"],
+    sq = S.world_model_errors(before, S.WorldModel(env.observation_size), S.normalize_obs(new["obs"], low, high), new["action"],
                               S.normalize_obs(new["next_obs"], low, high), True)
     np.testing.assert_allclose(new["reward"], np.tanh(10.0 * np.asarray(sq).mean(-1)), rtol=1e-5, atol=1e-6)
     assert not np.allclose(jax.tree.leaves(ts2.model_params)[0], jax.tree.leaves(before)[0])
@@ -510,7 +510,7 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
                 "perf/model_updates_per_s", "perf/policy_updates_per_s",
                 "task/walk_forward_return", "task/walk_backward_return", "timeline/walk_forward_return"):
         assert tag in tags, tag
-    bank = S.load_bank(os.path.join(full, "bank"), expected_env="op3")
+    bank = common.load_bank(os.path.join(full, "bank"), expected_env="op3")
     assert len(bank) >= 2 and bank.episodes[0] == 0 and np.all(np.diff(bank.episodes) > 0)
     obs = jnp.zeros((3, env.observation_size))
     acts = jax.vmap(S.policy_mean, in_axes=(0, None, None))(bank.params, obs, bank.obs_bounds)
@@ -523,7 +523,7 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
     assert meta_full["episodes"] == meta_part["episodes"] and meta_full["bank_count"] == meta_part["bank_count"]
     for a, b in zip(jax.tree.leaves(ts_full), jax.tree.leaves(ts_part)):
         np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-6, atol=1e-6)
-    bank_part = S.load_bank(os.path.join(part, "bank"))
+    bank_part = common.load_bank(os.path.join(part, "bank"))
     np.testing.assert_array_equal(bank_part.episodes, bank.episodes)
     for a, b in zip(jax.tree.leaves(bank_part.params), jax.tree.leaves(bank.params)):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
@@ -576,9 +576,9 @@ def test_seed_one_of_two_learns_as_it_alone_and_each_seed_resumes_alone(tiny, ru
         np.testing.assert_allclose(getattr(c.env_state.pipeline_state, field), getattr(a.env_state.pipeline_state, field),
                                    rtol=1e-3, atol=1e-5, err_msg=field)
     assert not np.allclose(np.asarray(d.model_replay.data["action"]), np.asarray(c.model_replay.data["action"]))
-    bank_a, bank_c = (S.load_bank(os.path.join(r, "bank")) for r in (full, pair))
+    bank_a, bank_c = (common.load_bank(os.path.join(r, "bank")) for r in (full, pair))
     np.testing.assert_array_equal(bank_c.episodes, bank_a.episodes)
-    assert len(S.load_bank(os.path.join(second, "bank"))) == host_d["bank_count"]
+    assert len(common.load_bank(os.path.join(second, "bank"))) == host_d["bank_count"]
 
     half = S.train(tiny_args(tmp_path, exp_name="half", num_seeds=2, max_iterations=2), progress=False)
     for run_dir in (half, half.replace("__half__1__", "__half__2__")):
@@ -627,7 +627,7 @@ def test_resume_checks_the_bank_and_removes_what_a_kill_left(runs, tmp_path):
         f.write("not the bank's: kept")
     common.bank_truncate(bank, len(files) - 1)  # as a resume from a checkpoint before the last snapshot does
     assert sorted(os.listdir(bank)) == sorted(files[:-1] + ["manifest.json", "notes.txt"])
-    assert len(S.load_bank(bank)) == len(files) - 1
+    assert len(common.load_bank(bank)) == len(files) - 1
 
     # A damaged chunk that the resume keeps: one line, before any training, nothing changed.
     run = str(tmp_path / "damaged")
@@ -681,7 +681,7 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(ti
     _, _, learner = tiny
     full, _, _ = runs
     killed = str(tmp_path / "killed")
-    save, due = common.save_checkpoint, common.checkpoint_due
+    save, due = common.run.save_checkpoint, common.run.checkpoint_due
 
     def save_then_copy(run_dir, step, state, meta):
         save(run_dir, step, state, meta)
@@ -694,8 +694,8 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(ti
             time.sleep(0.5)  # for the thread that watches for signals
         return due(iteration, *rest)
 
-    monkeypatch.setattr(common, "save_checkpoint", save_then_copy)
-    monkeypatch.setattr(common, "checkpoint_due", due_then_signal)
+    monkeypatch.setattr(common.run, "save_checkpoint", save_then_copy)
+    monkeypatch.setattr(common.run, "checkpoint_due", due_then_signal)
     with pytest.raises(SystemExit) as e:
         S.main(tiny_argv(tmp_path, exp_name="signalled", max_iterations=4))
     monkeypatch.undo()
@@ -719,8 +719,8 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(ti
         assert meta["iteration"] == 4 and meta["episodes"] == meta_full["episodes"]
         for a, b in zip(jax.tree.leaves(ts_full), jax.tree.leaves(ts)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-        np.testing.assert_array_equal(S.load_bank(os.path.join(d, "bank")).episodes,
-                                      S.load_bank(os.path.join(full, "bank")).episodes)
+        np.testing.assert_array_equal(common.load_bank(os.path.join(d, "bank")).episodes,
+                                      common.load_bank(os.path.join(full, "bank")).episodes)
         curves = read_scalars(d)
         assert {t: curves[t]["steps"] for t in every_iteration} == {t: [1, 2, 3, 4] for t in every_iteration}, d
     # --max-iterations 4, given to neither resume, held: a resume at it has nothing to do
@@ -757,7 +757,7 @@ def test_a_full_disk_is_one_line_and_keeps_what_was_written(tiny, tmp_path, monk
     assert msg.startswith("selmo_mjx.py: error: No space left on device for a checkpoint of ") and "\n" not in msg, msg
     assert msg.endswith(f"({run}/checkpoints/1): free space on that disk; a run continues from its last checkpoint "
                         "with --resume RUN (the checkpoints written so far are intact)"), msg
-    assert not os.path.exists(os.path.join(run, "checkpoints")) and len(S.load_bank(os.path.join(run, "bank"))) == 1
+    assert not os.path.exists(os.path.join(run, "checkpoints")) and len(common.load_bank(os.path.join(run, "bank"))) == 1
     assert "Traceback" not in capsys.readouterr().err
 
 
@@ -769,11 +769,16 @@ def test_resume_checks_answer_before_anything_is_built(runs, tmp_path, monkeypat
     shutil.copy(os.path.join(full, "config.json"), run)
     with pytest.raises(SystemExit, match="holds no complete checkpoint"):
         S.main(["--resume", str(run)])
+    stamp = f'"written_by": "selmo_mjx.py", "config_version": {common.CONFIG_VERSION}'
+    rhpo = "{" + stamp.replace("selmo", "rhpo") + ', "phase": "mid"}'  # another script's config
     for name, text, match in [("list", "[]", r"config.json is damaged \(a JSON list, not the run's flags\)"),
                               ("cut", '{"env": "op3", "num_en', r"config.json is damaged \(JSONDecodeError: "),
-                              ("type", '{"num_envs": "four"}', r"config.json is damaged: num_envs is 'four', not of type int"),
-                              ("rhpo", '{"phase": "mid", "bank": "x"}', r"config.json was not written by selmo_mjx.py: "
-                                                                        r"it sets bank, phase, which selmo_mjx.py")]:
+                              ("type", f'{{{stamp}, "num_envs": "four"}}', r"config.json is damaged: num_envs is 'four', "
+                                                                          r"not of type int"),
+                              ("old", '{"env": "op3", "num_envs": 4}', r"config.json was written by an older version of "
+                                                                       r"selmo-mjx, which this one does not continue: "
+                                                                       r"start a new run"),
+                              ("rhpo", rhpo, r"config.json was written by rhpo_mjx.py, not selmo_mjx.py")]:
         run = tmp_path / name
         run.mkdir()
         (run / "config.json").write_text(text)
@@ -814,7 +819,7 @@ def test_bank_round_trip_refusals_and_export(tmp_path):
     common.bank_append(path, _stack(snaps[:1]), [0], [0.0])
     common.bank_append(path, _stack(snaps[1:4]), [100, 200, 300], [1.0, 2.0, 3.0])
     assert common.bank_append(path, _stack(snaps[4:]), [400, 500, 600], [4.0, 5.0, 6.0]) == 7
-    bank = S.load_bank(path, expected_env="op3")
+    bank = common.load_bank(path, expected_env="op3")
     assert len(bank) == 7 and bank.env == "op3" and bank.config == {"seed": 1}
     np.testing.assert_array_equal(bank.episodes, [0, 100, 200, 300, 400, 500, 600])
     np.testing.assert_array_equal(bank.obs_low, bounds[0])
@@ -825,34 +830,34 @@ def test_bank_round_trip_refusals_and_export(tmp_path):
     np.testing.assert_allclose(acts[3], S.policy_mean(snaps[3], obs, bounds), rtol=1e-5, atol=1e-7)
 
     with pytest.raises(common.BankError, match="holds 'op3' policies, not 'jaco'"):
-        S.load_bank(path, expected_env="jaco")
+        common.load_bank(path, expected_env="jaco")
     with pytest.raises(common.BankError, match="no snapshot bank"):
-        S.load_bank(str(tmp_path / "nowhere"))
+        common.load_bank(str(tmp_path / "nowhere"))
     with pytest.raises(common.BankError, match="already exists"):
         common.bank_create(path, "op3", bounds, {})
 
     # Exports: a stride, an episode range, chosen indices.
-    ex = S.export_bank(path, str(tmp_path / "every3"), stride=3)
+    ex = common.export_bank(path, str(tmp_path / "every3"), stride=3)
     np.testing.assert_array_equal(ex.episodes, [0, 300, 600])
     for a, b in zip(jax.tree.leaves(ex.params), jax.tree.leaves(bank.params)):
         np.testing.assert_array_equal(a, b[::3])
-    np.testing.assert_array_equal(S.export_bank(path, str(tmp_path / "mid"), episode_range=(150, 450)).episodes, [200, 300, 400])
-    np.testing.assert_array_equal(S.export_bank(path, str(tmp_path / "pick"), indices=[6, 1]).episodes, [600, 100])
-    assert S.load_bank(str(tmp_path / "pick")).meta["source_indices"] == [6, 1]
+    np.testing.assert_array_equal(common.export_bank(path, str(tmp_path / "mid"), episode_range=(150, 450)).episodes, [200, 300, 400])
+    np.testing.assert_array_equal(common.export_bank(path, str(tmp_path / "pick"), indices=[6, 1]).episodes, [600, 100])
+    assert common.load_bank(str(tmp_path / "pick")).meta["source_indices"] == [6, 1]
     with pytest.raises(common.BankError, match="empty"):
-        S.export_bank(path, str(tmp_path / "none"), episode_range=(10_000, None))
+        common.export_bank(path, str(tmp_path / "none"), episode_range=(10_000, None))
 
     # Damage: a truncated chunk, then a truncated manifest.
     chunk = os.path.join(path, json.load(open(os.path.join(path, "manifest.json")))["chunks"][1]["file"])
     with open(chunk, "r+b") as f:
         f.truncate(os.path.getsize(chunk) - 10)
     with pytest.raises(common.BankError, match="damaged"):
-        S.load_bank(path)
+        common.load_bank(path)
     mpath = os.path.join(path, "manifest.json")
     with open(mpath, "r+b") as f:
         f.truncate(os.path.getsize(mpath) // 2)
     with pytest.raises(common.BankError, match="damaged"):
-        S.load_bank(path)
+        common.load_bank(path)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -903,32 +908,28 @@ def test_capture_video_without_offscreen_gl_fails_before_training(tmp_path, monk
     assert os.listdir(tmp_path) == []
 
 
-def test_jaco_smoke_run_with_interleaved_learner_steps(tmp_path):
+def test_jaco_smoke_run(tmp_path):
     """The whole loop on JACO (72 obs, 9 actions, sparse tasks): bank for jaco, refused as op3.
-    It also runs the learner steps interleaved (the OP3 tests run them in sequence), with
-    K = 2 model steps and 3 policy steps: pairs (model 1, policy 1), (model 2, policy 2), then
-    the surplus policy step."""
-    args = tiny_args(tmp_path, env="jaco", max_iterations=3, interleave_learner_steps=True, policy_steps_ratio=1.5)
+    With K = 2 model steps and 3 policy steps (--policy-steps-ratio 1.5): iteration 1 only
+    collects (4 trajectories < batch 8); in iteration 2 the 2 model steps label 16 items into D_pi,
+    which the 3 policy steps then draw from. Checkpoint 2 is read from a copy that holds only it."""
+    args = tiny_args(tmp_path, env="jaco", max_iterations=3, policy_steps_ratio=1.5)
     run = S.train(args, progress=False)
-    bank = S.load_bank(os.path.join(run, "bank"), expected_env="jaco")
+    bank = common.load_bank(os.path.join(run, "bank"), expected_env="jaco")
     assert bank.obs_low.shape == (72,) and len(bank) >= 1
     acts = jax.vmap(S.policy_mean, in_axes=(0, None, None))(bank.params, jnp.zeros((2, 72)), bank.obs_bounds)
     assert acts.shape == (len(bank), 2, 9)
     with pytest.raises(common.BankError, match="not 'op3'"):
-        S.load_bank(os.path.join(run, "bank"), expected_env="op3")
+        common.load_bank(os.path.join(run, "bank"), expected_env="op3")
     scalars = read_scalars(run)
     assert "task/lift_red_return" in scalars
     assert scalars["perf/model_updates"]["values"] == [0, 2, 2] and scalars["perf/policy_updates"]["values"] == [0, 3, 3]
     assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["2", "3"]  # every 2 + the end
-    # Iteration 1 only collects (4 trajectories < batch 8). In iteration 2, policy step 1 runs
-    # while D_pi holds ONLY model step 1's 8 labelled items, so it draws exactly those; steps in
-    # sequence would draw 8 of 16. Checkpoint 2 is read from a copy that holds only it.
     at_2 = tmp_path / "at_iteration_2"
     shutil.copytree(os.path.join(run, "checkpoints", "2"), at_2 / "checkpoints" / "2")
     ts, _ = _final_state(str(at_2), S.get_learner(args)[1])
     count = np.asarray(ts.policy_replay.count)
     assert int(ts.policy_replay.size) == 16 and count.sum() == 3 * args.batch_size
-    assert np.all(count[:8] >= 1), count
 
 
 # ---------------------------------------------------------------------------------------------
@@ -963,7 +964,7 @@ def _two_device_checks(tmp):
     run = S.train(args, progress=False)
     with open(os.path.join(run, "config.json")) as f:
         assert json.load(f)["num_devices"] == 2
-    bank = S.load_bank(os.path.join(run, "bank"), expected_env="op3")
+    bank = common.load_bank(os.path.join(run, "bank"), expected_env="op3")
     assert len(bank) >= 1 and bank.params["params"]["mean"]["kernel"].shape[0] == len(bank)  # one copy each
     env, learner = S.get_learner(args)
     assert learner.num_devices == 2
