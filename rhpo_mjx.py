@@ -823,36 +823,6 @@ def phase_interval(args: Args) -> Optional[tuple[int, int]]:
     return tuple(getattr(args, args.phase)) if args.phase in ("early", "mid", "late") else None
 
 
-def interval_skill_indices(episodes: np.ndarray, interval: tuple[int, int], k: int, seed: int,
-                     allow_partial: bool = False) -> np.ndarray:
-    """K distinct bank positions with lo <= episode < hi, drawn uniformly (seeded), sorted.
-
-    Refuses (ValueError) a bank that ends before the interval does (unless `allow_partial`: then
-    its snapshots inside the interval are used) and an interval holding fewer than K snapshots.
-    """
-    episodes = np.asarray(episodes)
-    lo, hi = interval
-    last = int(episodes.max()) if episodes.size else -1
-    if last < lo or (last < hi - 1 and not allow_partial):
-        raise ValueError(f"snapshot bank too short for the interval [{lo}, {hi}) episodes: its last snapshot is "
-                         f"at episode {last}; train SelMo longer, pick another --phase, or pass "
-                         f"--allow-partial-interval")
-    inside = np.flatnonzero((episodes >= lo) & (episodes < hi))
-    if inside.size < k:
-        raise ValueError(f"snapshot bank has {inside.size} snapshots in [{lo}, {hi}) episodes, "
-                         f"--num-skills {k} needs at least {k}")
-    rng = np.random.default_rng(seed)
-    return np.sort(rng.choice(inside, size=k, replace=False))
-
-
-def auto_skill_indices(episodes: np.ndarray, descriptors: np.ndarray, k: int) -> np.ndarray:
-    """K bank positions whose behaviours cover the bank's (`--phase auto`), sorted: farthest-point
-    sampling of the snapshots' behaviour descriptors (`common.farthest_point_sampling`), the first
-    pick the snapshot farthest from the initial policy, which is never picked itself (episode 0)."""
-    initial = np.flatnonzero(np.asarray(episodes) == 0)
-    return np.sort(common.farthest_point_sampling(descriptors, k, exclude=initial))
-
-
 def bank_behaviour(path: str, bank: common.Bank, args: Args) -> np.ndarray:
     """[snapshots, 2F] behaviour descriptors of the bank at `path`: the behaviour.csv that selmo_mjx.py's
     evaluation wrote beside it, if it holds these snapshots; else evaluated here (common's protocol,
@@ -903,10 +873,10 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
         if later < args.num_skills:
             raise ValueError(f"snapshot bank has {later} snapshots besides the initial policy, "
                              f"--num-skills {args.num_skills} needs at least {args.num_skills}")
-        idx = auto_skill_indices(bank.episodes, bank_behaviour(path, bank, args), args.num_skills)
+        idx = common.auto_skill_indices(bank.episodes, bank_behaviour(path, bank, args), args.num_skills)
     else:
         seed = args.seed if args.skill_seed is None else args.skill_seed
-        idx = interval_skill_indices(bank.episodes, phase_interval(args), args.num_skills, seed, args.allow_partial_interval)
+        idx = common.interval_skill_indices(bank.episodes, phase_interval(args), args.num_skills, seed, args.allow_partial_interval)
     params = jax.tree.map(lambda x: np.asarray(x)[idx], bank.params)
     return Skills(params, tuple(int(i) for i in idx), tuple(int(bank.episodes[i]) for i in idx),
                   np.asarray(bank.obs_low, np.float32), np.asarray(bank.obs_high, np.float32),

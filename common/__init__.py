@@ -19,8 +19,9 @@ answer before it. The names below are those the scripts, tests and docs use, e.g
 """
 
 from common.bank import Bank, BankError, bank_append, bank_check, bank_create, bank_truncate, code_version, export_bank, load_bank
-from common.behaviour import (MIN_PHASE_SNAPSHOTS, NOVELTY_THRESHOLD, behaviour_descriptor_names, behaviour_distances,
-                              farthest_point_sampling, novelty, pca_2d, segment_phases, standardise)
+from common.behaviour import (MIN_PHASE_SNAPSHOTS, NOVELTY_THRESHOLD, auto_skill_indices, behaviour_descriptor_names,
+                              behaviour_distances, farthest_point_sampling, interval_skill_indices, novelty, pca_2d,
+                              segment_phases, standardise)
 from common.checkpoint import (CHECKPOINTS, CheckpointError, checkpoint_to_resume, latest_checkpoint,
                                no_checkpoint_message, restore_checkpoint, save_checkpoint)
 from common.cli import (CONFIG_JSON, CONFIG_VERSION, Stopped, check_flags, check_run_root, check_seeds_and_replay, config_args, flag,

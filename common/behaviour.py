@@ -11,6 +11,9 @@ Descriptors are standardised over the bank (z-scores per column), and
                                                  (rhpo_mjx.py's --phase auto)
     pca_2d(descriptors)                          the behaviour map's coordinates (`common.plots`)
 
+and the skill choice of rhpo_mjx.py: `interval_skill_indices` (a phase's snapshots, drawn) and
+`auto_skill_indices` (those that cover the bank's behaviours).
+
 Pure numpy functions of the descriptors; `evaluate_bank` writes them to BEHAVIOUR_CSV.
 """
 
@@ -133,3 +136,34 @@ def pca_2d(descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         coords[:, a] = z @ axis
         explained[a] = sv[a] ** 2 / np.sum(sv**2)
     return coords, explained
+
+
+def interval_skill_indices(episodes: np.ndarray, interval: tuple[int, int], k: int, seed: int,
+                           allow_partial: bool = False) -> np.ndarray:
+    """K distinct bank positions with lo <= episode < hi, drawn uniformly (seeded), sorted: the
+    skills of rhpo_mjx.py's --phase early, mid and late.
+
+    Refuses (ValueError) a bank that ends before the interval does (unless `allow_partial`: then
+    its snapshots inside the interval are used) and an interval holding fewer than K snapshots.
+    """
+    episodes = np.asarray(episodes)
+    lo, hi = interval
+    last = int(episodes.max()) if episodes.size else -1
+    if last < lo or (last < hi - 1 and not allow_partial):
+        raise ValueError(f"snapshot bank too short for the interval [{lo}, {hi}) episodes: its last snapshot is "
+                         f"at episode {last}; train SelMo longer, pick another --phase, or pass "
+                         f"--allow-partial-interval")
+    inside = np.flatnonzero((episodes >= lo) & (episodes < hi))
+    if inside.size < k:
+        raise ValueError(f"snapshot bank has {inside.size} snapshots in [{lo}, {hi}) episodes, "
+                         f"--num-skills {k} needs at least {k}")
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(inside, size=k, replace=False))
+
+
+def auto_skill_indices(episodes: np.ndarray, descriptors: np.ndarray, k: int) -> np.ndarray:
+    """K bank positions whose behaviours cover the bank's (`--phase auto`), sorted: farthest-point
+    sampling of the snapshots' behaviour descriptors (`farthest_point_sampling`), the first
+    pick the snapshot farthest from the initial policy, which is never picked itself (episode 0)."""
+    initial = np.flatnonzero(np.asarray(episodes) == 0)
+    return np.sort(farthest_point_sampling(descriptors, k, exclude=initial))

@@ -149,19 +149,19 @@ def test_interval_sampling():
     episodes = np.arange(0, 3001, 100)
     picks = set()
     for seed in range(6):
-        idx = rh.interval_skill_indices(episodes, (1000, 2000), 5, seed)
+        idx = common.interval_skill_indices(episodes, (1000, 2000), 5, seed)
         assert len(set(idx.tolist())) == 5 and np.all(np.diff(idx) > 0)
         assert np.all((episodes[idx] >= 1000) & (episodes[idx] < 2000))
         picks.add(tuple(idx))
-        np.testing.assert_array_equal(idx, rh.interval_skill_indices(episodes, (1000, 2000), 5, seed))  # seeded
+        np.testing.assert_array_equal(idx, common.interval_skill_indices(episodes, (1000, 2000), 5, seed))  # seeded
     assert len(picks) > 1
     with pytest.raises(ValueError, match="too short"):
-        rh.interval_skill_indices(episodes, (2000, 4000), 5, 0)
+        common.interval_skill_indices(episodes, (2000, 4000), 5, 0)
     with pytest.raises(ValueError, match="too short"):
-        rh.interval_skill_indices(episodes, (5000, 6000), 5, 0, allow_partial=True)
-    assert len(rh.interval_skill_indices(episodes, (2000, 4000), 5, 0, allow_partial=True)) == 5
+        common.interval_skill_indices(episodes, (5000, 6000), 5, 0, allow_partial=True)
+    assert len(common.interval_skill_indices(episodes, (2000, 4000), 5, 0, allow_partial=True)) == 5
     with pytest.raises(ValueError, match="3 snapshots in"):
-        rh.interval_skill_indices(episodes, (2500, 2800), 5, 0)
+        common.interval_skill_indices(episodes, (2500, 2800), 5, 0)
 
 
 def _write_bank(path, env="jaco", n=31, spacing=100):
