@@ -1086,16 +1086,14 @@ def train(args: Args, progress: bool = True) -> str:
     with common.session(seed_args, run_dirs, "selmo_mjx.py", resuming, progress) as run:
         # What an iteration takes, for eta_max and the line a stop signal prints: on a CPU the estimate
         # until an iteration that ran the learner reports (a small run's first ones wait for data).
-        estimate = (S * common.cpu_iteration_s(args.env, args.num_envs, args.traj_len, k_model + k_policy, args.batch_size)
-                    if jax.default_backend() == "cpu" else None)
+        estimate = S * cpu_iteration_s(args) if jax.default_backend() == "cpu" else None
         run.iteration_s = estimate
         if progress:  # compiling takes ~1 min on a GPU and several on a CPU: say so before the wait
             size = f"{args.num_envs} actors x {args.traj_len} steps, {k_model} model + {k_policy} policy steps"
             print(f"run director{'y' if S == 1 else 'ies'}: {', '.join(run_dirs)}\ncompiling one iteration ("
                   + (size if S == 1 else f"{S} seeds, each {size}") + f") on {jax.devices()[0].device_kind} ...", flush=True)
             if jax.default_backend() == "cpu":  # an iteration is minutes here: say how many before the first
-                print(cpu_expectation(args, env.episode_length, k_model, k_policy, hosts[0]["iteration"],
-                                      hosts[0]["episodes"]), flush=True)
+                print(cpu_expectation(args, env.episode_length, hosts[0]["iteration"], hosts[0]["episodes"]), flush=True)
         iteration_fn = run.compiled(learner.iteration, ts, step=hosts[0]["iteration"])
         if progress:
             print(f"compiled in {run.compile_s:.0f} s", flush=True)
@@ -1193,22 +1191,26 @@ QUICK_LOOK = dict(num_envs=64, total_episodes=2000, model_replay_size=4096, poli
 QUICK_LOOK_ENVS = {"jaco": 32}
 
 
-def cpu_expectation(args: Args, episode_length: int, k_model: int, k_policy: int, iterations_done: int = 0,
-                    episodes_done: int = 0) -> str:
+def cpu_iteration_s(args: Args) -> float:
+    """What an iteration of `args` takes on 2 CPU cores (`common.cpu_iteration_s`)."""
+    k_model, k_policy = learner_steps(args)
+    return common.cpu_iteration_s(args.env, args.num_envs, args.traj_len, args.batch_size,
+                                  [(k_model, args.model_replay_size), (k_policy, args.policy_replay_size)])
+
+
+def cpu_expectation(args: Args, episode_length: int, iterations_done: int = 0, episodes_done: int = 0) -> str:
     """Two lines, printed before compiling on a CPU: what an iteration and the rest of the run
-    (to --total-episodes or --max-iterations) will take (`common.cpu_iteration_s`), and the
-    flags of a quick look."""
+    (to --total-episodes or --max-iterations) will take (`cpu_iteration_s`), and the flags of a
+    quick look."""
     iterations = math.ceil(max(args.total_episodes - episodes_done, 0) * episode_length / (args.num_envs * args.traj_len))
     if args.max_iterations:
         iterations = min(iterations, max(args.max_iterations - iterations_done, 0))
     quick = {**QUICK_LOOK, "num_envs": QUICK_LOOK_ENVS.get(args.env, QUICK_LOOK["num_envs"])}
-    q = Args(env=args.env, **quick)
-    hang = ("; JACO above 32 envs has hung on 2 cores (docs/troubleshooting.md)"
-            if args.env == "jaco" and args.num_envs > 32 else "")
-    return common.cpu_expectation(
-        f"selmo_mjx.py --env {args.env}", iterations, quick, hang,
-        iteration_s=common.cpu_iteration_s(args.env, args.num_envs, args.traj_len, k_model + k_policy, args.batch_size),
-        quick_iteration_s=common.cpu_iteration_s(q.env, q.num_envs, q.traj_len, sum(learner_steps(q)), q.batch_size))
+    hang = ("; JACO above 64 envs has hung on 2 cores (docs/troubleshooting.md)"
+            if args.env == "jaco" and args.num_envs > 64 else "")
+    return common.cpu_expectation(f"selmo_mjx.py --env {args.env}", iterations, quick, hang,
+                                  iteration_s=cpu_iteration_s(args),
+                                  quick_iteration_s=cpu_iteration_s(Args(env=args.env, **quick)))
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:

@@ -342,16 +342,22 @@ def stop_on_signals(notice: Callable[[str], str]) -> tuple[Callable[[], int], Ca
 
 
 
-# What an iteration costs on a 2-core CPU (jaxlib 0.10.2); measured: BENCHMARKS.md, On a CPU.
-CPU_ENV_STEPS_PER_S = {"op3": 400.0, "jaco": 480.0}
-CPU_UPDATE_S = 0.793  # one model or policy update of 64 trajectories x 50 steps
+# What an iteration costs on a 2-core CPU (jaxlib 0.10.2); measured: BENCHMARKS.md, On a CPU. An
+# update of 64 trajectories x 50 steps costs a fixed part per robot plus a part that grows with the
+# capacity of the replay it samples (the default 50,000 costs three times the quick look's 4,096).
+CPU_ENV_STEPS_PER_S = {"op3": 400.0, "jaco": 670.0}
+CPU_UPDATE_S = {"op3": 0.223, "jaco": 0.313}
+CPU_UPDATE_S_PER_SLOT = 0.114e-4  # per replay slot of one trajectory
 CPU_MEASURED_CORES = 2
 
 
-def cpu_iteration_s(env_name: str, num_envs: int, traj_len: int, updates: int, batch_size: int) -> float:
-    """Seconds per iteration on 2 CPU cores: env steps at the env's rate, plus updates scaled by B x T."""
+def cpu_iteration_s(env_name: str, num_envs: int, traj_len: int, batch_size: int,
+                    updates: Sequence[tuple[int, int]]) -> float:
+    """Seconds per iteration on 2 CPU cores: env steps at the env's rate, plus each (count, replay
+    capacity) of `updates` at its update cost, the fixed part scaled by B x T."""
     env_s = num_envs * traj_len / CPU_ENV_STEPS_PER_S.get(env_name, CPU_ENV_STEPS_PER_S["op3"])
-    return env_s + updates * (batch_size / 64) * (traj_len / 50) * CPU_UPDATE_S
+    fixed = CPU_UPDATE_S.get(env_name, CPU_UPDATE_S["op3"]) * (batch_size / 64)
+    return env_s + sum(n * (fixed + CPU_UPDATE_S_PER_SLOT * capacity) * (traj_len / 50) for n, capacity in updates)
 
 
 def duration_text(s: float) -> str:
@@ -370,7 +376,7 @@ def cpu_expectation(command: str, iterations: int, quick_flags: dict, warning: s
     a run small enough to watch. `warning` is appended to the first line."""
     flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in quick_flags.items())
     return (f"CPU ({os.cpu_count()} cores): an iteration of this size takes about {duration_text(iteration_s)} on "
-            f"{CPU_MEASURED_CORES} cores (measured at the default size, scaled), the episode count moves when one "
+            f"{CPU_MEASURED_CORES} cores (measured at the default and the quick-look size, scaled), the episode count moves when one "
             f"ends, and this run needs up to {iterations} iterations ({duration_text(iterations * iteration_s)}) once "
             f"episodes are full length{warning}.\n"
             f"For a quick look on a CPU: python {command} {flags} (about {duration_text(quick_iteration_s)} per iteration)")

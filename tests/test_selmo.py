@@ -606,9 +606,14 @@ def test_a_cpu_run_says_what_to_expect_at_once(runs):
         assert "For a quick look on a CPU: python selmo_mjx.py --env op3 --num-envs 64 --total-episodes 2000" in printed
     assert "iteration 1 running" in printed  # the bar says so before the first iteration reports
     # The default size is the measured one: 15 min 40 s per iteration on 2 cores.
-    line = S.cpu_expectation(S.Args(), 200, *S.learner_steps(S.Args()))
+    line = S.cpu_expectation(S.Args(), 200)
     assert "about 15 min 40 s on 2 cores" in line and "up to 391 iterations" in line and len(line.splitlines()) == 2
-    assert "hung on 2 cores" in S.cpu_expectation(S.Args(env="jaco"), 400, 512, 512)
+    assert "hung on 2 cores" in S.cpu_expectation(S.Args(env="jaco"), 400)
+    assert "hung" not in S.cpu_expectation(S.Args(env="jaco", num_envs=64), 400)  # 64 envs ran
+    # The quick looks' estimates lie within 1.5x of what they took (BENCHMARKS.md, On a CPU).
+    for env, measured_s in [("op3", 25.3), ("jaco", 14.0)]:
+        quick = S.Args(env=env, **{**S.QUICK_LOOK, "num_envs": S.QUICK_LOOK_ENVS.get(env, S.QUICK_LOOK["num_envs"])})
+        assert measured_s / 1.5 < S.cpu_iteration_s(quick) < measured_s * 1.5
 
 
 def test_resume_checks_the_bank_and_removes_what_a_kill_left(runs, tmp_path):
@@ -743,9 +748,9 @@ def test_resume_keeps_the_flags_not_given_and_takes_those_given(runs, capsys):
         "the flags a resume may change)",
         f"selmo_mjx.py: --no-stagger-episodes is ignored: {part} continues with its own --stagger-episodes (--resume in "
         "--help lists the flags a resume may change)"]
-    line = S.cpu_expectation(S.Args(max_iterations=3), 200, 512, 512)
+    line = S.cpu_expectation(S.Args(max_iterations=3), 200)
     assert "this run needs up to 3 iterations" in line, line
-    assert "needs up to 1 iterations" in S.cpu_expectation(S.Args(max_iterations=3), 200, 512, 512, iterations_done=2)
+    assert "needs up to 1 iterations" in S.cpu_expectation(S.Args(max_iterations=3), 200, iterations_done=2)
 
 
 def test_a_full_disk_is_one_line_and_keeps_what_was_written(tiny, tmp_path, monkeypatch, capsys):
