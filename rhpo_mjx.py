@@ -152,12 +152,27 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
 # What --resume takes from the command line; every other flag keeps the run's value.
 RESUMABLE = ("total_env_steps", *common.RUN_FLAGS)
 # Fields that change nothing a jitted function computes (run bookkeeping, skill choice).
-NOT_COMPUTATION = (*common.NOT_COMPUTATION, "total_env_steps", "bank", "phase", "early", "mid", "late", "skill_seed",
-                   "allow_partial_interval", "eval_every", "eval_rollouts")
+NOT_COMPUTATION = (
+    *common.NOT_COMPUTATION,
+    "total_env_steps",
+    "bank",
+    "phase",
+    "early",
+    "mid",
+    "late",
+    "skill_seed",
+    "allow_partial_interval",
+    "eval_every",
+    "eval_rollouts",
+)
 # The skill flags each --phase does not read.
-PHASE_IGNORES = {"none": ("bank", "num_skills", "skill_seed", "allow_partial_interval", "early", "mid", "late"),
-                 "auto": ("skill_seed", "allow_partial_interval", "early", "mid", "late"),
-                 "early": ("mid", "late"), "mid": ("early", "late"), "late": ("early", "mid")}
+PHASE_IGNORES = {
+    "none": ("bank", "num_skills", "skill_seed", "allow_partial_interval", "early", "mid", "late"),
+    "auto": ("skill_seed", "allow_partial_interval", "early", "mid", "late"),
+    "early": ("mid", "late"),
+    "mid": ("early", "late"),
+    "late": ("early", "mid"),
+}
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
@@ -306,8 +321,13 @@ def make_nets(args: Args, spec: Spec) -> Nets:
     low, high = jnp.asarray(spec.obs_low, jnp.float32), jnp.asarray(spec.obs_high, jnp.float32)
     norm = lambda o: normalize_obs(o, low, high)  # noqa: E731
     comp = Policy(spec.act_size, tuple(args.policy_hidden), args.policy_init_scale, args.policy_min_scale)
-    return Nets(HighLevel(spec.num_skills + 1, tuple(args.high_level_hidden)), comp,
-                Critic(tuple(args.critic_hidden)), norm, make_skills(spec))
+    return Nets(
+        HighLevel(spec.num_skills + 1, tuple(args.high_level_hidden)),
+        comp,
+        Critic(tuple(args.critic_hidden)),
+        norm,
+        make_skills(spec),
+    )
 
 
 def mixture(nets: Nets, params, frozen, obs):
@@ -423,13 +443,29 @@ class Duals(NamedTuple):
 
 def init_duals(args: Args, act_size: int) -> Duals:
     f = lambda v, n: jnp.full((n,), v, jnp.float32)  # noqa: E731
-    return Duals(f(args.init_log_temperature, 1), f(args.init_log_alpha_mean, act_size),
-                 f(args.init_log_alpha_stddev, act_size), f(args.init_log_alpha_categorical, 1),
-                 f(args.init_log_temperature, 1))
+    return Duals(
+        f(args.init_log_temperature, 1),
+        f(args.init_log_alpha_mean, act_size),
+        f(args.init_log_alpha_stddev, act_size),
+        f(args.init_log_alpha_categorical, 1),
+        f(args.init_log_temperature, 1),
+    )
 
 
-def rhpo_policy_loss(duals: Duals, online_logits, target_logits, o_mean, o_std, t_mean, t_std,
-                     skill_means, skill_stds, actions, q_values, args: Args):
+def rhpo_policy_loss(
+    duals: Duals,
+    online_logits,
+    target_logits,
+    o_mean,
+    o_std,
+    t_mean,
+    t_std,
+    skill_means,
+    skill_stds,
+    actions,
+    q_values,
+    args: Args,
+):
     """RHPO M-step + duals on X states.
 
     The categorical's bound epsilon_categorical (1e-4) is small on purpose: before the critic is
@@ -449,7 +485,9 @@ def rhpo_policy_loss(duals: Duals, online_logits, target_logits, o_mean, o_std, 
     kl_nonparam = jnp.sum(weights * jnp.log(q_values.shape[0] * weights + 1e-8), axis=0)
     if args.action_penalization:
         cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)
-        pen_w, pen_loss = e_step_weights_and_temperature_loss(cost, args.epsilon_penalty, dual_value(duals.log_penalty_temperature))
+        pen_w, pen_loss = e_step_weights_and_temperature_loss(
+            cost, args.epsilon_penalty, dual_value(duals.log_penalty_temperature)
+        )
         weights, loss_temperature = weights + pen_w, loss_temperature + pen_loss
 
     skill_lp = None
@@ -473,13 +511,26 @@ def rhpo_policy_loss(duals: Duals, online_logits, target_logits, o_mean, o_std, 
     kl_cat = jnp.sum(jnp.exp(log_w_t) * (log_w_t - log_w_o), axis=-1, keepdims=True)  # [X, 1]
     kl_mean = gaussian_kl(t_mean, t_std, o_mean, t_std)  # [X, D]
     kl_std = gaussian_kl(t_mean, t_std, t_mean, o_std)
-    alpha_cat, alpha_mean, alpha_std = (dual_value(duals.log_alpha_categorical), dual_value(duals.log_alpha_mean),
-                                        dual_value(duals.log_alpha_stddev))
+    alpha_cat, alpha_mean, alpha_std = (
+        dual_value(duals.log_alpha_categorical),
+        dual_value(duals.log_alpha_mean),
+        dual_value(duals.log_alpha_stddev),
+    )
     l_kl_cat, l_alpha_cat = kl_penalty_and_dual_loss(kl_cat, alpha_cat, args.epsilon_categorical)
     l_kl_mean, l_alpha_mean = kl_penalty_and_dual_loss(kl_mean, alpha_mean, args.epsilon_mean)
     l_kl_std, l_alpha_std = kl_penalty_and_dual_loss(kl_std, alpha_std, args.epsilon_stddev)
-    loss = (loss_cat + loss_mean + loss_std + l_kl_cat + l_kl_mean + l_kl_std
-            + l_alpha_cat + l_alpha_mean + l_alpha_std + loss_temperature)
+    loss = (
+        loss_cat
+        + loss_mean
+        + loss_std
+        + l_kl_cat
+        + l_kl_mean
+        + l_kl_std
+        + l_alpha_cat
+        + l_alpha_mean
+        + l_alpha_std
+        + loss_temperature
+    )
     w = jnp.exp(log_w_o)
     stats = {
         "mpo/temperature": jnp.mean(temperature),
@@ -513,8 +564,12 @@ class Replay(NamedTuple):
 
 def replay_init(capacity: int, example: dict) -> Replay:
     z = jnp.zeros((), jnp.int32)
-    return Replay({k: jnp.zeros((capacity,) + v.shape, v.dtype) for k, v in example.items()},
-                  jnp.zeros((capacity,), jnp.int32), z, z)
+    return Replay(
+        {k: jnp.zeros((capacity,) + v.shape, v.dtype) for k, v in example.items()},
+        jnp.zeros((capacity,), jnp.int32),
+        z,
+        z,
+    )
 
 
 def replay_insert(replay: Replay, items: dict) -> Replay:
@@ -568,8 +623,11 @@ def learner_steps(args: Args) -> int:
 def make_optimizers(args: Args):
     """(policy, critic, dual) optimisers: Adam after global-norm clipping, as in selmo_mjx."""
     clip = optax.clip_by_global_norm(args.grad_norm_clip)
-    return (optax.chain(clip, optax.adam(args.policy_lr)), optax.chain(clip, optax.adam(args.critic_lr)),
-            optax.chain(clip, optax.adam(args.dual_lr)))
+    return (
+        optax.chain(clip, optax.adam(args.policy_lr)),
+        optax.chain(clip, optax.adam(args.critic_lr)),
+        optax.chain(clip, optax.adam(args.dual_lr)),
+    )
 
 
 def init_learner_params(args: Args, spec: Spec, nets: Nets, key):
@@ -598,17 +656,20 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         R = states.shape[1]
         rows = states.reshape(B * R, -1)
         t_logits, t_means, t_stds = mixture(nets, target_params, frozen, rows)  # [B R, C(, D)]
-        sampled = mixture_sample(key, jnp.broadcast_to(t_logits, (M,) + t_logits.shape),
-                                 jnp.broadcast_to(t_means, (M,) + t_means.shape),
-                                 jnp.broadcast_to(t_stds, (M,) + t_stds.shape))[0]  # [M, B R, D]
+        sampled = mixture_sample(
+            key,
+            jnp.broadcast_to(t_logits, (M,) + t_logits.shape),
+            jnp.broadcast_to(t_means, (M,) + t_means.shape),
+            jnp.broadcast_to(t_stds, (M,) + t_stds.shape),
+        )[0]  # [M, B R, D]
         rows_n = nets.norm(rows)
         q_sampled = nets.critic.apply(target_critic_params, jnp.broadcast_to(rows_n, (M,) + rows_n.shape), sampled)
         v_next = jnp.take_along_axis(jnp.mean(q_sampled, axis=0).reshape(B, R), next_rows, axis=1)
 
         def at_s(x, axis=0):  # the rows of s_0..s_{T-1}: [.., B R, ..] -> [.., B T, ..] along `axis`
-            x = x.reshape(x.shape[:axis] + (B, R) + x.shape[axis + 1:])
+            x = x.reshape(x.shape[:axis] + (B, R) + x.shape[axis + 1 :])
             x = jax.lax.slice_in_dim(x, 0, T, axis=axis + 1)
-            return x.reshape(x.shape[:axis] + (BT,) + x.shape[axis + 2:])
+            return x.reshape(x.shape[:axis] + (BT,) + x.shape[axis + 2 :])
 
         t_logits, t_means, t_stds = at_s(t_logits), at_s(t_means), at_s(t_stds)
         sampled, q_improve = at_s(sampled, axis=1), at_s(q_sampled, axis=1)
@@ -619,8 +680,14 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         c = trace_coefficients(log_pi - batch["logp"].reshape(-1), args.retrace_lambda)
         q_taken = nets.critic.apply(target_critic_params, obs_n, action)
         g = jax.vmap(retrace_targets, in_axes=(0, 0, 0, 0, 0, 0, None))(
-            batch["reward"], batch["terminal"], batch["done"], q_taken.reshape(B, T), v_next.reshape(B, T),
-            c.reshape(B, T), args.discount)
+            batch["reward"],
+            batch["terminal"],
+            batch["done"],
+            q_taken.reshape(B, T),
+            v_next.reshape(B, T),
+            c.reshape(B, T),
+            args.discount,
+        )
         g = jax.lax.stop_gradient(g.reshape(-1))
         q = nets.critic.apply(critic_params, obs_n, action)
         critic_loss = 0.5 * jnp.mean(jnp.square(q - g))
@@ -630,10 +697,28 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         o_mean, o_std = nets.comp.apply(params["comp"], obs_n)
         skill_means = t_means[:, 1:] if spec.num_skills else None
         skill_stds = t_stds[:, 1:] if spec.num_skills else None
-        loss, stats = rhpo_policy_loss(duals, o_logits, t_logits, o_mean, o_std, t_means[:, 0], t_stds[:, 0],
-                                       skill_means, skill_stds, sampled, q_improve, args)
-        stats.update({"losses/critic_loss": critic_loss, "critic/q_mean": jnp.mean(q),
-                      "critic/target_mean": jnp.mean(g), "critic/retrace_c_mean": jnp.mean(c)})
+        loss, stats = rhpo_policy_loss(
+            duals,
+            o_logits,
+            t_logits,
+            o_mean,
+            o_std,
+            t_means[:, 0],
+            t_stds[:, 0],
+            skill_means,
+            skill_stds,
+            sampled,
+            q_improve,
+            args,
+        )
+        stats.update(
+            {
+                "losses/critic_loss": critic_loss,
+                "critic/q_mean": jnp.mean(q),
+                "critic/target_mean": jnp.mean(g),
+                "critic/retrace_c_mean": jnp.mean(c),
+            }
+        )
         return loss + critic_loss, stats
 
     grad_fn = jax.grad(losses, argnums=(0, 1, 2), has_aux=True)
@@ -646,8 +731,16 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         def update(ts):
             batch = {k: v[idx] for k, v in ts.replay.data.items()}
             replay = ts.replay._replace(count=ts.replay.count.at[idx].add(1))
-            (g_pi, g_q, g_dual), stats = grad_fn(ts.params, ts.critic_params, ts.duals, ts.target_params,
-                                                 ts.target_critic_params, ts.frozen, batch, k_loss)
+            (g_pi, g_q, g_dual), stats = grad_fn(
+                ts.params,
+                ts.critic_params,
+                ts.duals,
+                ts.target_params,
+                ts.target_critic_params,
+                ts.frozen,
+                batch,
+                k_loss,
+            )
             up, policy_opt = policy_tx.update(g_pi, ts.policy_opt, ts.params)
             params = optax.apply_updates(ts.params, up)
             up, critic_opt = critic_tx.update(g_q, ts.critic_opt, ts.critic_params)
@@ -656,11 +749,18 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
             duals = clip_duals(optax.apply_updates(ts.duals, up))
             steps = ts.learner_steps + 1
             return ts._replace(
-                params=params, critic_params=critic_params, duals=duals, policy_opt=policy_opt,
-                critic_opt=critic_opt, dual_opt=dual_opt, replay=replay, learner_steps=steps,
+                params=params,
+                critic_params=critic_params,
+                duals=duals,
+                policy_opt=policy_opt,
+                critic_opt=critic_opt,
+                dual_opt=dual_opt,
+                replay=replay,
+                learner_steps=steps,
                 target_params=optax.periodic_update(params, ts.target_params, steps, args.target_update_period),
-                target_critic_params=optax.periodic_update(critic_params, ts.target_critic_params, steps,
-                                                           args.target_update_period),
+                target_critic_params=optax.periodic_update(
+                    critic_params, ts.target_critic_params, steps, args.target_update_period
+                ),
             ), stats
 
         def skip(ts):
@@ -711,11 +811,32 @@ def make_learner(args: Args, env, spec: Spec) -> Learner:
         env_state = train_env.reset(jax.random.split(k_env, N))
         params, critic_params, duals = init_learner_params(args, spec, nets, k_net)
         f32 = lambda *s: jnp.zeros((T,) + s, jnp.float32)  # noqa: E731
-        traj = dict(obs=f32(spec.obs_size), action=f32(spec.act_size), logp=f32(), next_obs=f32(spec.obs_size),
-                    reward=f32(), terminal=f32(), done=f32(), component=jnp.zeros((T,), jnp.int32))
-        return TrainState(env_state, jnp.zeros((N,)), params, params, critic_params, critic_params, frozen,
-                          policy_tx.init(params), critic_tx.init(critic_params), duals, dual_tx.init(duals),
-                          replay_init(args.replay_size, traj), jnp.zeros((), jnp.int32), key)
+        traj = dict(
+            obs=f32(spec.obs_size),
+            action=f32(spec.act_size),
+            logp=f32(),
+            next_obs=f32(spec.obs_size),
+            reward=f32(),
+            terminal=f32(),
+            done=f32(),
+            component=jnp.zeros((T,), jnp.int32),
+        )
+        return TrainState(
+            env_state,
+            jnp.zeros((N,)),
+            params,
+            params,
+            critic_params,
+            critic_params,
+            frozen,
+            policy_tx.init(params),
+            critic_tx.init(critic_params),
+            duals,
+            dual_tx.init(duals),
+            replay_init(args.replay_size, traj),
+            jnp.zeros((), jnp.int32),
+            key,
+        )
 
     def init(keys, frozen) -> TrainState:
         """keys [S, 2]: one PRNG key per seed; frozen: the seeds' skills stacked [S, K, ...] or None."""
@@ -740,10 +861,20 @@ def make_learner(args: Args, env, spec: Spec) -> Learner:
             trunc = per_seed(nxt.info["truncation"].astype(jnp.float32))
             reward = per_seed(nxt.metrics[args.task].astype(jnp.float32))
             ep_ret = ep_ret + reward
-            finished = dict(episodes=finished["episodes"] + jnp.sum(done, axis=1),
-                       returns=finished["returns"] + jnp.sum(ep_ret * done, axis=1))
-            tr = dict(obs=obs, action=action, logp=logp, next_obs=per_seed(nxt.info["obs_before_reset"]),
-                      reward=reward, terminal=done * (1.0 - trunc), done=done, component=comp.astype(jnp.int32))
+            finished = dict(
+                episodes=finished["episodes"] + jnp.sum(done, axis=1),
+                returns=finished["returns"] + jnp.sum(ep_ret * done, axis=1),
+            )
+            tr = dict(
+                obs=obs,
+                action=action,
+                logp=logp,
+                next_obs=per_seed(nxt.info["obs_before_reset"]),
+                reward=reward,
+                terminal=done * (1.0 - trunc),
+                done=done,
+                component=comp.astype(jnp.int32),
+            )
             return (nxt, ep_ret * (1.0 - done), finished), tr
 
         finished0 = dict(episodes=jnp.zeros((S,)), returns=jnp.zeros((S,)))
@@ -757,14 +888,16 @@ def make_learner(args: Args, env, spec: Spec) -> Learner:
         ts = ts._replace(key=key, replay=replay_insert(ts.replay, traj))
         ts, (ok, stats) = jax.lax.scan(learner_step, ts, jax.random.split(k_learn, K))
         metrics = _masked_mean(stats, ok)
-        metrics.update({
-            "perf/learner_updates": jnp.sum(ok),
-            "charts/episodes_this_iter": finished["episodes"],
-            "charts/train_return": finished["returns"] / jnp.maximum(finished["episodes"], 1.0),
-            "charts/step_reward": jnp.mean(traj["reward"]),
-            "replay/size": ts.replay.size,
-            "replay/eligible": jnp.sum(replay_eligible(ts.replay, args.max_samples_per_traj)),
-        })
+        metrics.update(
+            {
+                "perf/learner_updates": jnp.sum(ok),
+                "charts/episodes_this_iter": finished["episodes"],
+                "charts/train_return": finished["returns"] / jnp.maximum(finished["episodes"], 1.0),
+                "charts/step_reward": jnp.mean(traj["reward"]),
+                "replay/size": ts.replay.size,
+                "replay/eligible": jnp.sum(replay_eligible(ts.replay, args.max_samples_per_traj)),
+            }
+        )
         for c in range(spec.num_skills + 1):
             metrics[f"acting/fraction_{'task' if c == 0 else f'skill{c}'}"] = jnp.mean(traj["component"] == c)
         return ts, metrics
@@ -835,16 +968,25 @@ def bank_behaviour(path: str, bank: common.Bank, args: Args) -> np.ndarray:
             return table.descriptors
     cfg = bank.config or {}
     rollouts = int(cfg.get("eval_rollouts", 20))
-    print(f"{csv_path} {'holds other snapshots' if found else 'not found'}: evaluating {len(bank)} snapshots x "
-          f"{rollouts} rollouts for their behaviour (selmo_mjx.py --evaluate RUN writes it for reuse)", file=sys.stderr)
+    print(
+        f"{csv_path} {'holds other snapshots' if found else 'not found'}: evaluating {len(bank)} snapshots x "
+        f"{rollouts} rollouts for their behaviour (selmo_mjx.py --evaluate RUN writes it for reuse)",
+        file=sys.stderr,
+    )
     bounds = (jnp.asarray(bank.obs_low), jnp.asarray(bank.obs_high))
     scales = _snapshot_scales(cfg)
 
     def policy(params, obs):  # the snapshot's clipped mean, as selmo_mjx.py evaluates it
         return jnp.clip(snapshot_apply(params, obs, bounds, *scales)[0], -1.0, 1.0)
 
-    return common.evaluate_policies(make_env(args), policy, bank.params, jax.random.PRNGKey(int(cfg.get("seed", 1))),
-                                    rollouts, snapshot_chunk=cfg.get("eval_snapshot_chunk") or None)["behaviour"]
+    return common.evaluate_policies(
+        make_env(args),
+        policy,
+        bank.params,
+        jax.random.PRNGKey(int(cfg.get("seed", 1))),
+        rollouts,
+        snapshot_chunk=cfg.get("eval_snapshot_chunk") or None,
+    )["behaviour"]
 
 
 def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
@@ -853,8 +995,10 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
     if args.phase == "none":
         return Skills(None, (), (), np.zeros(0, np.float32), np.zeros(0, np.float32), 0.7, 1e-6, None)
     if not args.bank:
-        raise ValueError(f"--phase {args.phase} needs --bank (a selmo_mjx.py run directory or bank); "
-                         "use --phase none for the no-skill baseline")
+        raise ValueError(
+            f"--phase {args.phase} needs --bank (a selmo_mjx.py run directory or bank); "
+            "use --phase none for the no-skill baseline"
+        )
     path = resolve_bank_path(args.bank)
     bank = common.load_bank(path, expected_env=args.env)  # BankError (a ValueError) says why
     if len(bank) == 0 or bank.params is None:
@@ -866,21 +1010,33 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
     except (KeyError, TypeError, IndexError):
         raise ValueError(f"snapshot bank {path} is damaged (its parameters are not a selmo_mjx Policy)") from None
     if out_dim != act_size or in_dim != obs_size:
-        raise ValueError(f"snapshot bank {path} holds policies for obs {in_dim} / actions {out_dim}, "
-                         f"env {args.env!r} has obs {obs_size} / actions {act_size}")
+        raise ValueError(
+            f"snapshot bank {path} holds policies for obs {in_dim} / actions {out_dim}, "
+            f"env {args.env!r} has obs {obs_size} / actions {act_size}"
+        )
     if args.phase == "auto":
         later = int(np.sum(bank.episodes != 0))  # checked before an evaluation of the bank
         if later < args.num_skills:
-            raise ValueError(f"snapshot bank has {later} snapshots besides the initial policy, "
-                             f"--num-skills {args.num_skills} needs at least {args.num_skills}")
+            raise ValueError(
+                f"snapshot bank has {later} snapshots besides the initial policy, "
+                f"--num-skills {args.num_skills} needs at least {args.num_skills}"
+            )
         idx = common.auto_skill_indices(bank.episodes, bank_behaviour(path, bank, args), args.num_skills)
     else:
         seed = args.seed if args.skill_seed is None else args.skill_seed
-        idx = common.interval_skill_indices(bank.episodes, phase_interval(args), args.num_skills, seed, args.allow_partial_interval)
+        idx = common.interval_skill_indices(
+            bank.episodes, phase_interval(args), args.num_skills, seed, args.allow_partial_interval
+        )
     params = jax.tree.map(lambda x: np.asarray(x)[idx], bank.params)
-    return Skills(params, tuple(int(i) for i in idx), tuple(int(bank.episodes[i]) for i in idx),
-                  np.asarray(bank.obs_low, np.float32), np.asarray(bank.obs_high, np.float32),
-                  *_snapshot_scales(bank.config or {}), path)
+    return Skills(
+        params,
+        tuple(int(i) for i in idx),
+        tuple(int(bank.episodes[i]) for i in idx),
+        np.asarray(bank.obs_low, np.float32),
+        np.asarray(bank.obs_high, np.float32),
+        *_snapshot_scales(bank.config or {}),
+        path,
+    )
 
 
 # =============================================================================================
@@ -888,11 +1044,33 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
 # =============================================================================================
 def validate_args(args: Args) -> None:
     """One-line ValueError for settings that cannot run."""
-    common.check_flags(args, positive=[
-        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "max_samples_per_traj",
-        "num_action_samples", "target_update_period", "eval_every", "eval_rollouts", "samples_per_insert", "policy_lr",
-        "critic_lr", "dual_lr", "epsilon", "epsilon_mean", "epsilon_stddev", "epsilon_categorical", "policy_init_scale"],
-        non_negative=["checkpoint_every", "checkpoint_every_s"], unit_interval=["discount", "retrace_lambda"])
+    common.check_flags(
+        args,
+        positive=[
+            "num_seeds",
+            "num_envs",
+            "total_env_steps",
+            "traj_len",
+            "replay_size",
+            "batch_size",
+            "max_samples_per_traj",
+            "num_action_samples",
+            "target_update_period",
+            "eval_every",
+            "eval_rollouts",
+            "samples_per_insert",
+            "policy_lr",
+            "critic_lr",
+            "dual_lr",
+            "epsilon",
+            "epsilon_mean",
+            "epsilon_stddev",
+            "epsilon_categorical",
+            "policy_init_scale",
+        ],
+        non_negative=["checkpoint_every", "checkpoint_every_s"],
+        unit_interval=["discount", "retrace_lambda"],
+    )
     common.check_seeds_and_replay(args)
     if args.phase != "none" and args.num_skills <= 0:
         raise ValueError(f"--num-skills must be positive with --phase {args.phase}, got {args.num_skills}")
@@ -912,11 +1090,19 @@ def make_spec(args: Args, env, skills: Skills) -> Spec:
     shapes = ()
     if skills.num:
         shapes = tuple(tuple(np.shape(x)[1:]) for x in jax.tree.leaves(skills.params))
-    return Spec(int(env.observation_size), int(env.action_size), tuple(np.asarray(low, np.float64).tolist()),
-                tuple(np.asarray(high, np.float64).tolist()), skills.num,
-                tuple(np.asarray(skills.obs_low, np.float64).tolist()),
-                tuple(np.asarray(skills.obs_high, np.float64).tolist()), skills.init_scale, skills.min_scale, shapes,
-                int(env.episode_length))
+    return Spec(
+        int(env.observation_size),
+        int(env.action_size),
+        tuple(np.asarray(low, np.float64).tolist()),
+        tuple(np.asarray(high, np.float64).tolist()),
+        skills.num,
+        tuple(np.asarray(skills.obs_low, np.float64).tolist()),
+        tuple(np.asarray(skills.obs_high, np.float64).tolist()),
+        skills.init_scale,
+        skills.min_scale,
+        shapes,
+        int(env.episode_length),
+    )
 
 
 def _tree_digest(tree) -> str:
@@ -940,14 +1126,16 @@ def check_skills(run_dir: str, skills: Skills) -> None:
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ValueError(f"{path} is damaged ({type(e).__name__}: {e}); restore it from a copy") from None
     if digest != _tree_digest(skills.params):
-        raise ValueError(f"the bank's snapshots {list(skills.indices)} differ from the skills {run_dir} was trained "
-                         f"with ({SKILLS_JSON}; bank changed or moved?)")
+        raise ValueError(
+            f"the bank's snapshots {list(skills.indices)} differ from the skills {run_dir} was trained "
+            f"with ({SKILLS_JSON}; bank changed or moved?)"
+        )
 
 
 def seed_state(ts: TrainState, i: int, num_envs: int) -> TrainState:
     """Seed i of a several-seed state, shaped as a one-seed state (what its checkpoint holds)."""
-    env_state = jax.tree.map(lambda x: x[i * num_envs:(i + 1) * num_envs], ts.env_state)
-    return jax.tree.map(lambda x: x[i:i + 1], ts._replace(env_state=None))._replace(env_state=env_state)
+    env_state = jax.tree.map(lambda x: x[i * num_envs : (i + 1) * num_envs], ts.env_state)
+    return jax.tree.map(lambda x: x[i : i + 1], ts._replace(env_state=None))._replace(env_state=env_state)
 
 
 def stack_skills(skills: Sequence[Skills]):
@@ -960,12 +1148,18 @@ def stack_skills(skills: Sequence[Skills]):
 def ignored(args: Args) -> list[str]:
     """One line for each flag given that this run does not read (PHASE_IGNORES), and for a
     learning start that the replay size caps."""
-    why = {"none": "--phase none uses no skills", "auto": "--phase auto picks the skills that cover the bank's behaviours"}
-    notes = common.ignored_flags(args, PHASE_IGNORES[args.phase], why.get(args.phase, f"--phase {args.phase} draws "
-                                                                                     f"from --{args.phase}"))
+    why = {
+        "none": "--phase none uses no skills",
+        "auto": "--phase auto picks the skills that cover the bank's behaviours",
+    }
+    notes = common.ignored_flags(
+        args, PHASE_IGNORES[args.phase], why.get(args.phase, f"--phase {args.phase} draws from --{args.phase}")
+    )
     if args.learning_starts > args.replay_size:
-        notes.append(f"--learning-starts {args.learning_starts} exceeds --replay-size {args.replay_size}: the learner "
-                     "starts once the replay is full")
+        notes.append(
+            f"--learning-starts {args.learning_starts} exceeds --replay-size {args.replay_size}: the learner "
+            "starts once the replay is full"
+        )
     return notes
 
 
@@ -1001,15 +1195,31 @@ def train(args: Args, progress: bool = True) -> str:
     run_dirs = [args.resume] if resuming else common.new_run_dirs(args, seed_args)
     if not resuming:
         for run_dir, sk in zip(run_dirs, skills):
-            common.atomic_write_text(os.path.join(run_dir, SKILLS_JSON), json.dumps(dict(
-                bank=sk.bank_path and os.path.abspath(sk.bank_path), phase=args.phase, interval=phase_interval(args),
-                indices=list(sk.indices), episodes=list(sk.episodes), digest=_tree_digest(sk.params)), indent=2))
+            common.atomic_write_text(
+                os.path.join(run_dir, SKILLS_JSON),
+                json.dumps(
+                    dict(
+                        bank=sk.bank_path and os.path.abspath(sk.bank_path),
+                        phase=args.phase,
+                        interval=phase_interval(args),
+                        indices=list(sk.indices),
+                        episodes=list(sk.episodes),
+                        digest=_tree_digest(sk.params),
+                    ),
+                    indent=2,
+                ),
+            )
 
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
     ts = learner.init(keys, stack_skills(skills))
-    host = dict(iteration=0, env_steps=0, wall_time=0.0, episodes=[0] * args.num_seeds,
-                rows=[[] for _ in seed_args],
-                eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 7)).tolist())
+    host = dict(
+        iteration=0,
+        env_steps=0,
+        wall_time=0.0,
+        episodes=[0] * args.num_seeds,
+        rows=[[] for _ in seed_args],
+        eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 7)).tolist(),
+    )
     if resuming:
         ts, saved = common.restore_checkpoint(run_dirs[0], ts, "rhpo_mjx.py", step)
         host.update(saved, episodes=[saved["episodes"]], rows=[saved["rows"]])
@@ -1018,33 +1228,55 @@ def train(args: Args, progress: bool = True) -> str:
     with common.session(seed_args, run_dirs, "rhpo_mjx.py", resuming, progress) as run:
         if not resuming:
             for w, sk in zip(run.writers, skills):
-                w.add_text("skills", f"phase {args.phase}, bank positions {list(sk.indices)}, episodes {list(sk.episodes)}")
+                w.add_text(
+                    "skills", f"phase {args.phase}, bank positions {list(sk.indices)}, episodes {list(sk.episodes)}"
+                )
         steps_per_iter = args.num_envs * args.traj_len  # per seed
         total_iters = math.ceil(args.total_env_steps / steps_per_iter)
         iteration_fn = run.compiled(learner.iteration, ts, step=host["iteration"])
         for run_dir, sk in zip(run_dirs, skills):
             print(f"run {run_dir}: phase {args.phase}, skills at episodes {list(sk.episodes)}", file=sys.stderr)
-        print(f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, {learner.learner_steps} learner "
-              f"steps per seed and iteration, {total_iters} iterations", file=sys.stderr)
+        print(
+            f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, {learner.learner_steps} learner "
+            f"steps per seed and iteration, {total_iters} iterations",
+            file=sys.stderr,
+        )
 
         def evaluate(ts):
             key, k_eval = jax.random.split(jnp.asarray(host["eval_key"], jnp.uint32))
             host["eval_key"] = np.asarray(key).tolist()
-            res = common.evaluate_policies(env, learner.eval_policy, {"params": ts.params, "frozen": ts.frozen}, k_eval,
-                                           args.eval_rollouts)
-            common.log_learning_curves(run_dirs, run.writers, host["rows"], res, args.task, env.task_names,
-                                       host["env_steps"], host["episodes"], host["wall_time"])
+            res = common.evaluate_policies(
+                env, learner.eval_policy, {"params": ts.params, "frozen": ts.frozen}, k_eval, args.eval_rollouts
+            )
+            common.log_learning_curves(
+                run_dirs,
+                run.writers,
+                host["rows"],
+                res,
+                args.task,
+                env.task_names,
+                host["env_steps"],
+                host["episodes"],
+                host["wall_time"],
+            )
             return float(np.mean(res[f"{args.task}_mean"]))
 
         def checkpoint(it):
-            run.checkpoint(it, ((seed_state(ts, i, args.num_envs), dict(host, episodes=host["episodes"][i],
-                                                                         rows=host["rows"][i]))
-                                for i in range(len(run_dirs))))
+            run.checkpoint(
+                it,
+                (
+                    (seed_state(ts, i, args.num_envs), dict(host, episodes=host["episodes"][i], rows=host["rows"][i]))
+                    for i in range(len(run_dirs))
+                ),
+            )
 
         start_iteration = host["iteration"]
-        bar = run.progress_bar(total_iters * steps_per_iter * args.num_seeds,
-                               min(host["iteration"], total_iters) * steps_per_iter * args.num_seeds,
-                               unit="step", unit_scale=True)
+        bar = run.progress_bar(
+            total_iters * steps_per_iter * args.num_seeds,
+            min(host["iteration"], total_iters) * steps_per_iter * args.num_seeds,
+            unit="step",
+            unit_scale=True,
+        )
         last_return = host["rows"][0][-1]["eval_return_mean"] if host["rows"][0] else None
         run.started = True
         while host["iteration"] < total_iters and not run.stop_signal():
@@ -1069,8 +1301,12 @@ def train(args: Args, progress: bool = True) -> str:
             if run.checkpoint_due(it) and it < total_iters and not run.stop_signal():
                 checkpoint(it)
             bar.update(steps_per_iter * args.num_seeds)
-            bar.set_postfix(sps=f"{steps_per_iter * args.num_seeds / dt:.0f}", ups=f"{updates / dt:.1f}",
-                            ep=host["episodes"][0], ret="-" if last_return is None else f"{last_return:.1f}")
+            bar.set_postfix(
+                sps=f"{steps_per_iter * args.num_seeds / dt:.0f}",
+                ups=f"{updates / dt:.1f}",
+                ep=host["episodes"][0],
+                ret="-" if last_return is None else f"{last_return:.1f}",
+            )
         if host["iteration"] != start_iteration or not resuming:
             checkpoint(host["iteration"])
     run.raise_if_stopped(host["iteration"])

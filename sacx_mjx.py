@@ -231,8 +231,14 @@ class Spec:
 
 
 def make_networks(args: Args, spec: Spec):
-    policy = Policy(spec.action_dim, spec.num_intentions, args.policy_torso, args.policy_head,
-                    args.policy_init_scale, args.policy_min_scale)
+    policy = Policy(
+        spec.action_dim,
+        spec.num_intentions,
+        args.policy_torso,
+        args.policy_head,
+        args.policy_init_scale,
+        args.policy_min_scale,
+    )
     critic = Critic(spec.num_intentions, args.critic_torso, args.critic_head)
     return policy, critic
 
@@ -340,7 +346,9 @@ def mpo_loss(duals: Duals, online_mean, online_std, target_mean, target_std, act
     if args.action_penalization:
         # MO-MPO: a second objective, -|a - clip(a)|, with its own temperature, weights added.
         cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)
-        pen_w, pen_loss = e_step_weights_and_temperature_loss(cost, args.epsilon_penalty, dual_value(duals.log_penalty_temperature))
+        pen_w, pen_loss = e_step_weights_and_temperature_loss(
+            cost, args.epsilon_penalty, dual_value(duals.log_penalty_temperature)
+        )
         weights = weights + pen_w
         loss_temperature = loss_temperature + pen_loss
 
@@ -475,8 +483,11 @@ def schedule_observe(sched, slot, main_reward, done, args: Args):
 def make_optimizers(args: Args):
     """(policy, critic, dual) optimisers: Adam after global-norm clipping, as in selmo_mjx."""
     clip = optax.clip_by_global_norm(args.grad_norm_clip)
-    return (optax.chain(clip, optax.adam(args.policy_lr)), optax.chain(clip, optax.adam(args.critic_lr)),
-            optax.chain(clip, optax.adam(args.dual_lr)))
+    return (
+        optax.chain(clip, optax.adam(args.policy_lr)),
+        optax.chain(clip, optax.adam(args.critic_lr)),
+        optax.chain(clip, optax.adam(args.dual_lr)),
+    )
 
 
 def init_mpo(key, args: Args, spec: Spec):
@@ -551,8 +562,13 @@ def make_learner_update(args: Args, spec: Spec, normalise):
 
         # -- policy: MPO per intention on the sampled actions at the segment's states -------------
         o_mean, o_std = policy.apply(params["policy"], states[:, :t_len])  # (B, T, I, A)
-        flat = lambda x: jnp.moveaxis(x.reshape((-1,) + x.shape[-2:]), -2, 0)  # (..., I, A) -> (I, S, A)  # noqa: E731
-        flat_n = lambda x: jnp.moveaxis(x.reshape((x.shape[0], -1) + x.shape[-2:]), -2, 0)  # (N, ..., I, A) -> (I, N, S, A)  # noqa: E731
+
+        def flat(x):  # (..., I, A) -> (I, S, A)
+            return jnp.moveaxis(x.reshape((-1,) + x.shape[-2:]), -2, 0)
+
+        def flat_n(x):  # (N, ..., I, A) -> (I, N, S, A)
+            return jnp.moveaxis(x.reshape((x.shape[0], -1) + x.shape[-2:]), -2, 0)
+
         q_pol = jnp.moveaxis(q_sampled[:, :, :t_len].reshape(args.num_action_samples, -1, n_i), -1, 0)  # (I, N, S)
         losses, stats = jax.vmap(lambda d, om, os_, tm, ts, a, q: mpo_loss(d, om, os_, tm, ts, a, q, args))(
             params["duals"],
@@ -591,8 +607,12 @@ def make_learner_update(args: Args, spec: Spec, normalise):
             "opt_critic": opt_critic,
             "opt_duals": opt_duals,
             "steps": steps,
-            "target_policy": optax.periodic_update(policy_params, mpo["target_policy"], steps, args.target_update_period),
-            "target_critic": optax.periodic_update(critic_params, mpo["target_critic"], steps, args.target_update_period),
+            "target_policy": optax.periodic_update(
+                policy_params, mpo["target_policy"], steps, args.target_update_period
+            ),
+            "target_critic": optax.periodic_update(
+                critic_params, mpo["target_critic"], steps, args.target_update_period
+            ),
         }
         return new, metrics
 
@@ -716,7 +736,14 @@ def make_learner(args: Args, env) -> Learner:
         for h in range(carry[1]["q_table"].shape[1]):
             for i, name in enumerate(spec.intentions):
                 metrics[f"sacq_table/slot{h}_{name}"] = carry[1]["q_table"][:, h, i]
-        new_state = {"mpo": mpo, "replay": replay, "env": carry[0], "sched": carry[1], "ep_return": carry[2], "key": key}
+        new_state = {
+            "mpo": mpo,
+            "replay": replay,
+            "env": carry[0],
+            "sched": carry[1],
+            "ep_return": carry[2],
+            "key": key,
+        }
         return new_state, metrics
 
     def eval_policy(policy_params, obs):
@@ -738,14 +765,41 @@ def get_learner(args: Args):
 # ===============================================================================================
 def validate_args(args: Args) -> None:
     """One-line ValueError for settings that cannot run (before anything is built or written)."""
-    common.check_flags(args, positive=[
-        "num_seeds", "num_envs", "total_env_steps", "traj_len", "replay_size", "batch_size", "schedule_period",
-        "samples_per_insert", "target_update_period", "num_action_samples", "epsilon", "epsilon_mean",
-        "epsilon_stddev", "policy_lr", "critic_lr", "dual_lr", "sacq_lr", "sacq_temperature",
-        "policy_init_scale", "eval_every", "eval_rollouts"],
-        non_negative=["episode_length", "learner_steps", "learning_starts", "checkpoint_every", "checkpoint_every_s",
-                      "policy_min_scale"],
-        unit_interval=["discount", "retrace_lambda", "sacq_epsilon"])
+    common.check_flags(
+        args,
+        positive=[
+            "num_seeds",
+            "num_envs",
+            "total_env_steps",
+            "traj_len",
+            "replay_size",
+            "batch_size",
+            "schedule_period",
+            "samples_per_insert",
+            "target_update_period",
+            "num_action_samples",
+            "epsilon",
+            "epsilon_mean",
+            "epsilon_stddev",
+            "policy_lr",
+            "critic_lr",
+            "dual_lr",
+            "sacq_lr",
+            "sacq_temperature",
+            "policy_init_scale",
+            "eval_every",
+            "eval_rollouts",
+        ],
+        non_negative=[
+            "episode_length",
+            "learner_steps",
+            "learning_starts",
+            "checkpoint_every",
+            "checkpoint_every_s",
+            "policy_min_scale",
+        ],
+        unit_interval=["discount", "retrace_lambda", "sacq_epsilon"],
+    )
     common.check_seeds_and_replay(args)
 
 
@@ -766,20 +820,28 @@ def make_spec(args: Args, env) -> Spec:
 
 def seed_state(state, i: int, num_envs: int):
     """Seed i of a several-seed state, shaped as a one-seed state (what its checkpoint holds)."""
-    rest = jax.tree.map(lambda x: x[i:i + 1], {k: v for k, v in state.items() if k != "env"})
-    return {**rest, "env": jax.tree.map(lambda x: x[i * num_envs:(i + 1) * num_envs], state["env"])}
+    rest = jax.tree.map(lambda x: x[i : i + 1], {k: v for k, v in state.items() if k != "env"})
+    return {**rest, "env": jax.tree.map(lambda x: x[i * num_envs : (i + 1) * num_envs], state["env"])}
 
 
 def ignored(args: Args) -> list[str]:
     """One line for each flag given that this run does not read, and for a learning start that the
     replay size caps."""
-    notes = common.ignored_flags(args, ("sacq_temperature", "sacq_epsilon") if args.schedule == "sacu" else (),
-                                 "--schedule sacu draws intentions uniformly")
-    notes += common.ignored_flags(args, ("samples_per_insert",) if args.learner_steps else (),
-                                  f"--learner-steps {args.learner_steps} sets the learner steps")
+    notes = common.ignored_flags(
+        args,
+        ("sacq_temperature", "sacq_epsilon") if args.schedule == "sacu" else (),
+        "--schedule sacu draws intentions uniformly",
+    )
+    notes += common.ignored_flags(
+        args,
+        ("samples_per_insert",) if args.learner_steps else (),
+        f"--learner-steps {args.learner_steps} sets the learner steps",
+    )
     if args.learning_starts > args.replay_size:
-        notes.append(f"--learning-starts {args.learning_starts} exceeds --replay-size {args.replay_size}: the learner "
-                     "starts once the replay is full")
+        notes.append(
+            f"--learning-starts {args.learning_starts} exceeds --replay-size {args.replay_size}: the learner "
+            "starts once the replay is full"
+        )
     return notes
 
 
@@ -814,11 +876,16 @@ def train(args: Args, progress: bool = True) -> str:
     steps_per_iter = args.num_envs * args.traj_len  # per seed
     total_iters = math.ceil(args.total_env_steps / steps_per_iter)
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
-    host = dict(iteration=0, env_steps=0, wall_time=0.0, episodes=[0] * args.num_seeds, rows=[[] for _ in seed_args],
-                eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 12345)).tolist())
+    host = dict(
+        iteration=0,
+        env_steps=0,
+        wall_time=0.0,
+        episodes=[0] * args.num_seeds,
+        rows=[[] for _ in seed_args],
+        eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 12345)).tolist(),
+    )
     if resuming:  # the template is shapes only: no second replay on the device
-        state, saved = common.restore_checkpoint(run_dirs[0], jax.eval_shape(learner.init, keys), "sacx_mjx.py",
-                                                 step)
+        state, saved = common.restore_checkpoint(run_dirs[0], jax.eval_shape(learner.init, keys), "sacx_mjx.py", step)
         host.update(saved, episodes=[saved["episodes"]], rows=[saved["rows"]])
         common.write_run_config(run_dirs[0], args)  # with the flags this resume changed, for the next one
     else:  # committed to the device like a restored state, so that a resumed run hits the same compiled code
@@ -828,17 +895,30 @@ def train(args: Args, progress: bool = True) -> str:
         iteration_fn = run.compiled(learner.iteration, state, jnp.asarray(True), step=host["iteration"])
         for run_dir in run_dirs:
             print(f"run {run_dir}: intentions {spec.intentions}", file=sys.stderr)
-        print(f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, K={k} learner steps per seed and "
-              f"iteration, {total_iters} iterations", file=sys.stderr)
+        print(
+            f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, K={k} learner steps per seed and "
+            f"iteration, {total_iters} iterations",
+            file=sys.stderr,
+        )
 
         def checkpoint(it):
-            run.checkpoint(it, ((seed_state(state, i, args.num_envs), dict(host, episodes=host["episodes"][i],
-                                                                            rows=host["rows"][i]))
-                                for i in range(len(run_dirs))))
+            run.checkpoint(
+                it,
+                (
+                    (
+                        seed_state(state, i, args.num_envs),
+                        dict(host, episodes=host["episodes"][i], rows=host["rows"][i]),
+                    )
+                    for i in range(len(run_dirs))
+                ),
+            )
 
         start_iteration = host["iteration"]
-        bar = run.progress_bar(total_iters * steps_per_iter * args.num_seeds,
-                               host["iteration"] * steps_per_iter * args.num_seeds, unit="step")
+        bar = run.progress_bar(
+            total_iters * steps_per_iter * args.num_seeds,
+            host["iteration"] * steps_per_iter * args.num_seeds,
+            unit="step",
+        )
         learner_names = ("q/", "retrace", "rho/", "critic", "policy", "mpo/", "losses/")
         run.started = True
         while host["iteration"] < total_iters and not run.stop_signal():
@@ -855,20 +935,34 @@ def train(args: Args, progress: bool = True) -> str:
             for i, w in enumerate(run.writers):
                 host["episodes"][i] += int(metrics["episodes"][i])
                 for name, value in metrics.items():
-                    if (not do_learn and name.startswith(learner_names)) or (name.startswith("train_return") and not metrics["episodes"][i]):
+                    if (not do_learn and name.startswith(learner_names)) or (
+                        name.startswith("train_return") and not metrics["episodes"][i]
+                    ):
                         continue  # nothing learned / no episode finished in this iteration
                     w.add_scalar(f"train/{name}" if "/" not in name else name, float(value[i]), x)
             updates = k * args.num_seeds if do_learn else 0.0
             run.log_perf(x, dt, steps_per_iter * args.num_seeds, updates=updates)
             bar.update(steps_per_iter * args.num_seeds)
-            bar.set_postfix(sps=f"{steps_per_iter * args.num_seeds / dt:.0f}", ups=f"{updates / dt:.1f}",
-                            ep=host["episodes"][0])
+            bar.set_postfix(
+                sps=f"{steps_per_iter * args.num_seeds / dt:.0f}", ups=f"{updates / dt:.1f}", ep=host["episodes"][0]
+            )
             if common.eval_due(x, steps_per_iter, args.eval_every, it, total_iters):
                 key, k_e = jax.random.split(jnp.asarray(host["eval_key"], jnp.uint32))
                 host["eval_key"] = np.asarray(key).tolist()
-                res = common.evaluate_policies(env, learner.eval_policy, state["mpo"]["policy"], k_e, args.eval_rollouts)
-                common.log_learning_curves(run_dirs, run.writers, host["rows"], res, args.task, spec.intentions, x,
-                                           host["episodes"], host["wall_time"])
+                res = common.evaluate_policies(
+                    env, learner.eval_policy, state["mpo"]["policy"], k_e, args.eval_rollouts
+                )
+                common.log_learning_curves(
+                    run_dirs,
+                    run.writers,
+                    host["rows"],
+                    res,
+                    args.task,
+                    spec.intentions,
+                    x,
+                    host["episodes"],
+                    host["wall_time"],
+                )
             if (run.checkpoint_due(it) or it == total_iters) and not run.stop_signal():
                 checkpoint(it)
         if run.stop_signal() and (host["iteration"] != start_iteration or not resuming):

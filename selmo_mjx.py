@@ -174,8 +174,17 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
 # Flags of `Args` a resumed run may change without changing the computation.
 RUN_LENGTH_FLAGS = ("total_episodes", "max_iterations", "stop_after_s", *common.RUN_FLAGS)
 # Flags that change what is evaluated or filmed, never the training computation.
-EVAL_FLAGS = ("evaluate", "evaluate_at_end", "eval_rollouts", "eval_snapshot_chunk", "eval_every_snapshots",
-              "capture_video", "video_at_episodes", "video_best_on", "behaviour_novelty_threshold")
+EVAL_FLAGS = (
+    "evaluate",
+    "evaluate_at_end",
+    "eval_rollouts",
+    "eval_snapshot_chunk",
+    "eval_every_snapshots",
+    "capture_video",
+    "video_at_episodes",
+    "video_best_on",
+    "behaviour_novelty_threshold",
+)
 # What --resume takes from the command line; every other flag keeps the run's value.
 RESUMABLE = RUN_LENGTH_FLAGS + EVAL_FLAGS
 
@@ -226,7 +235,9 @@ class Policy(nn.Module):
         for i, h in enumerate(self.hidden):
             x = nn.elu(nn.Dense(h, dtype=self.dtype, name=f"hidden_{i}")(x))
         mean = nn.Dense(self.action_size, kernel_init=_small_init, dtype=self.dtype, name="mean")(x).astype(jnp.float32)
-        raw = nn.Dense(self.action_size, kernel_init=_small_init, dtype=self.dtype, name="stddev")(x).astype(jnp.float32)
+        raw = nn.Dense(self.action_size, kernel_init=_small_init, dtype=self.dtype, name="stddev")(x).astype(
+            jnp.float32
+        )
         # acme's MultivariateNormalDiagHead: stddev starts at init_scale, never below min_scale.
         std = jax.nn.softplus(raw) * (self.init_scale / jax.nn.softplus(0.0)) + self.min_scale
         return mean, std
@@ -265,8 +276,11 @@ class WorldModel(nn.Module):
 def make_networks(args: Args, obs_size: int, act_size: int) -> tuple[Policy, Critic, WorldModel]:
     """(policy, critic, world model) at the paper's sizes, computing in --matmul-dtype."""
     dtype = jnp.dtype(args.matmul_dtype)
-    return (Policy(act_size, init_scale=args.policy_init_scale, min_scale=args.policy_min_scale, dtype=dtype),
-            Critic(dtype=dtype), WorldModel(obs_size, dtype=dtype))
+    return (
+        Policy(act_size, init_scale=args.policy_init_scale, min_scale=args.policy_min_scale, dtype=dtype),
+        Critic(dtype=dtype),
+        WorldModel(obs_size, dtype=dtype),
+    )
 
 
 def policy_module_from_params(params, init_scale: float = 0.7, min_scale: float = 1e-6) -> Policy:
@@ -290,7 +304,7 @@ def policy_apply(params, obs, obs_bounds, init_scale: float = 0.7, min_scale: fl
 def policy_mean(params, obs, obs_bounds):
     """Deterministic action (policy mean, clipped to [-1, 1]) at RAW observations.
 
-        actions = jax.vmap(policy_mean, in_axes=(0, None, None))(bank.params, obs, bank.obs_bounds)
+    actions = jax.vmap(policy_mean, in_axes=(0, None, None))(bank.params, obs, bank.obs_bounds)
     """
     return jnp.clip(policy_apply(params, obs, obs_bounds)[0], -1.0, 1.0)
 
@@ -334,8 +348,10 @@ def reward_dim_weights(args: Args, env) -> np.ndarray:
     """[state_dim] 0/1: the dimensions whose error the curiosity reward counts (--reward-exclude)."""
     unknown = sorted(set(args.reward_exclude) - set(env.obs_slices))
     if unknown:
-        raise ValueError(f"--reward-exclude {' '.join(unknown)}: not an observation group of {args.env}; "
-                         f"groups: {' '.join(env.obs_slices)}")
+        raise ValueError(
+            f"--reward-exclude {' '.join(unknown)}: not an observation group of {args.env}; "
+            f"groups: {' '.join(env.obs_slices)}"
+        )
     w = np.ones(env.observation_size, np.float32)
     for name in args.reward_exclude:
         w[env.obs_slices[name]] = 0.0
@@ -440,7 +456,9 @@ def mpo_loss(duals: Duals, online_mean, online_std, target_mean, target_std, act
     if args.action_penalization:
         # MO-MPO: a second objective, -|a - clip(a)|, with its own temperature, weights added.
         cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)
-        pen_w, pen_loss = e_step_weights_and_temperature_loss(cost, args.epsilon_penalty, dual_value(duals.log_penalty_temperature))
+        pen_w, pen_loss = e_step_weights_and_temperature_loss(
+            cost, args.epsilon_penalty, dual_value(duals.log_penalty_temperature)
+        )
         weights = weights + pen_w
         loss_temperature = loss_temperature + pen_loss
 
@@ -658,8 +676,12 @@ def make_optimizers(args: Args):
     """(world model, policy, critic, dual) optimisers: the paper's plain Adam for f_dyn; Adam after
     global-norm clipping for the MPO learner (the same chains in rhpo_mjx and sacx_mjx)."""
     clip = optax.clip_by_global_norm(args.grad_norm_clip)
-    return (optax.adam(args.model_lr), optax.chain(clip, optax.adam(args.policy_lr)),
-            optax.chain(clip, optax.adam(args.critic_lr)), optax.chain(clip, optax.adam(args.dual_lr)))
+    return (
+        optax.adam(args.model_lr),
+        optax.chain(clip, optax.adam(args.policy_lr)),
+        optax.chain(clip, optax.adam(args.critic_lr)),
+        optax.chain(clip, optax.adam(args.dual_lr)),
+    )
 
 
 def make_learner(args: Args, env) -> Learner:
@@ -695,17 +717,36 @@ def make_learner(args: Args, env) -> Learner:
         critic_params = critic.init(k_c, o, a)
         duals = init_duals(args, act_size)
         f32 = lambda *s: jnp.zeros((T,) + s, jnp.float32)  # noqa: E731
-        traj = dict(obs=f32(obs_size), action=f32(act_size), logp=f32(), next_obs=f32(obs_size),
-                    terminal=f32(), truncation=f32())
+        traj = dict(
+            obs=f32(obs_size),
+            action=f32(act_size),
+            logp=f32(),
+            next_obs=f32(obs_size),
+            terminal=f32(),
+            truncation=f32(),
+        )
         z = jnp.zeros((), jnp.int32)
         return TrainState(
-            env_state, jnp.zeros((N, len(tasks))), jnp.zeros((N,), jnp.int32),
-            model_params, model_tx.init(model_params), policy_params, critic_params,
-            policy_params, critic_params, policy_tx.init(policy_params), critic_tx.init(critic_params),
-            duals, dual_tx.init(duals),
+            env_state,
+            jnp.zeros((N, len(tasks))),
+            jnp.zeros((N,), jnp.int32),
+            model_params,
+            model_tx.init(model_params),
+            policy_params,
+            critic_params,
+            policy_params,
+            critic_params,
+            policy_tx.init(policy_params),
+            critic_tx.init(critic_params),
+            duals,
+            dual_tx.init(duals),
             replay_init(args.model_replay_size, traj),
             replay_init(args.policy_replay_size, {**traj, "reward": f32()}),
-            z, z, jnp.zeros((obs_size,), jnp.float32), key)
+            z,
+            z,
+            jnp.zeros((obs_size,), jnp.float32),
+            key,
+        )
 
     # -- acting: N actors, T steps of the current policy with sampled actions --------------------
     def collect(ts: TrainState):
@@ -722,27 +763,41 @@ def make_learner(args: Args, env) -> Learner:
             trunc = nxt.info["truncation"].astype(jnp.float32)
             task_r = jnp.stack([nxt.metrics[t] for t in tasks], axis=-1)
             ep_ret, ep_len = ep_ret + task_r, ep_len + 1
-            finished = dict(episodes=finished["episodes"] + jnp.sum(done),
-                       returns=finished["returns"] + jnp.sum(ep_ret * done[:, None], axis=0),
-                       lengths=finished["lengths"] + jnp.sum(ep_len * done),
-                       step_rewards=finished["step_rewards"] + jnp.sum(task_r, axis=0))
-            transition = dict(obs=obs, action=action, logp=logp, next_obs=nxt.info["obs_before_reset"],
-                              terminal=done * (1.0 - trunc), truncation=trunc)
+            finished = dict(
+                episodes=finished["episodes"] + jnp.sum(done),
+                returns=finished["returns"] + jnp.sum(ep_ret * done[:, None], axis=0),
+                lengths=finished["lengths"] + jnp.sum(ep_len * done),
+                step_rewards=finished["step_rewards"] + jnp.sum(task_r, axis=0),
+            )
+            transition = dict(
+                obs=obs,
+                action=action,
+                logp=logp,
+                next_obs=nxt.info["obs_before_reset"],
+                terminal=done * (1.0 - trunc),
+                truncation=trunc,
+            )
             ep_ret, ep_len = ep_ret * (1.0 - done[:, None]), jnp.where(done > 0, 0, ep_len)
             return (nxt, ep_ret, ep_len, finished), transition
 
-        finished0 = dict(episodes=jnp.zeros(()), returns=jnp.zeros((len(tasks),)), lengths=jnp.zeros(()),
-                    step_rewards=jnp.zeros((len(tasks),)))
+        finished0 = dict(
+            episodes=jnp.zeros(()),
+            returns=jnp.zeros((len(tasks),)),
+            lengths=jnp.zeros(()),
+            step_rewards=jnp.zeros((len(tasks),)),
+        )
         (env_state, ep_ret, ep_len, finished), traj = jax.lax.scan(
-            step, (ts.env_state, ts.ep_return, ts.ep_length, finished0), jax.random.split(dev.own_key(k_steps), T))
+            step, (ts.env_state, ts.ep_return, ts.ep_length, finished0), jax.random.split(dev.own_key(k_steps), T)
+        )
         traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)  # [T, N, ...] -> [N, T, ...]
         ts = ts._replace(env_state=env_state, ep_return=ep_ret, ep_length=ep_len, key=key)
         return ts, traj, finished
 
     # -- world model: one Adam step, and the curiosity labels of its batch -----------------------
     def model_loss(params, batch):
-        sq = world_model_errors(params, world_model, norm(batch["obs"]), batch["action"],
-                                norm(batch["next_obs"]), args.predict_delta)
+        sq = world_model_errors(
+            params, world_model, norm(batch["obs"]), batch["action"], norm(batch["next_obs"]), args.predict_delta
+        )
         return jnp.mean(sq), sq
 
     def model_update(ts: TrainState, batch):
@@ -754,15 +809,23 @@ def make_learner(args: Args, env) -> Learner:
             sq = sq * reward_dim_scale(err_mean, reward_weights, args.reward_norm_floor)
         reward = curiosity_reward(sq, args.eta_r, args.reward_mean_over_dims, reward_weights)
         updates, model_opt = model_tx.update(dev.mean(grads), ts.model_opt, ts.model_params)
-        ts = ts._replace(model_params=optax.apply_updates(ts.model_params, updates), model_opt=model_opt,
-                         model_steps=ts.model_steps + 1, err_mean=err_mean)
+        ts = ts._replace(
+            model_params=optax.apply_updates(ts.model_params, updates),
+            model_opt=model_opt,
+            model_steps=ts.model_steps + 1,
+            err_mean=err_mean,
+        )
         # Which observation groups the reward comes from: each group's share of the squared error,
         # and the reward without it (a group the model cannot predict dominates the reward).
         group_err, r_without = dev.mean(
-            curiosity_group_stats(sq, groups, args.eta_r, args.reward_mean_over_dims, reward_weights))
+            curiosity_group_stats(sq, groups, args.eta_r, args.reward_mean_over_dims, reward_weights)
+        )
         share = group_err / jnp.maximum(jnp.sum(group_err), 1e-12)
-        stats = {"losses/model_loss": dev.mean(loss),
-                 "curiosity/reward_mean": dev.mean(jnp.mean(reward)), "curiosity/reward_max": dev.max(jnp.max(reward))}
+        stats = {
+            "losses/model_loss": dev.mean(loss),
+            "curiosity/reward_mean": dev.mean(jnp.mean(reward)),
+            "curiosity/reward_max": dev.max(jnp.max(reward)),
+        }
         for j, name in enumerate(env.obs_slices):
             stats[f"curiosity_share/{name}"] = share[j]
             stats[f"curiosity_without/{name}"] = r_without[j]
@@ -795,16 +858,16 @@ def make_learner(args: Args, env) -> Learner:
 
     def policy_losses(policy_params, critic_params, duals, target_policy_params, target_critic_params, batch, noise):
         B = batch["reward"].shape[0]
-        states, next_rows = value_rows(norm(batch["obs"]), norm(batch["next_obs"]), batch["truncation"],
-                                       one_truncation)
+        states, next_rows = value_rows(norm(batch["obs"]), norm(batch["next_obs"]), batch["truncation"], one_truncation)
         s = states[:, :T].reshape(B * T, obs_size)
         action = batch["action"].reshape(B * T, act_size)
         # Target policy and critic at every row: E-step samples at s, V(s') for the bootstrap.
         flat = states.reshape(B * R, obs_size)
         t_mean_all, t_std_all = policy.apply(target_policy_params, flat)
         sampled_all = t_mean_all + t_std_all * noise  # noise: [num_action_samples, B R, act_size]
-        q_all = critic.apply(target_critic_params, jnp.broadcast_to(flat, sampled_all.shape[:-1] + (obs_size,)),
-                             sampled_all)
+        q_all = critic.apply(
+            target_critic_params, jnp.broadcast_to(flat, sampled_all.shape[:-1] + (obs_size,)), sampled_all
+        )
 
         def at_s(x):  # rows 0..T-1 of every item, the states s_t: [..., B R, k] -> [..., B T, k]
             lead, k = x.shape[:-2], x.shape[-1]
@@ -821,15 +884,27 @@ def make_learner(args: Args, env) -> Learner:
         end = jnp.maximum(batch["terminal"], batch["truncation"])
         shape = (B, T)
         g = jax.vmap(retrace_targets, in_axes=(0, 0, 0, 0, 0, 0, None))(
-            batch["reward"], batch["terminal"], end, q_taken_target.reshape(shape), v_next.reshape(shape),
-            c.reshape(shape), args.discount)
+            batch["reward"],
+            batch["terminal"],
+            end,
+            q_taken_target.reshape(shape),
+            v_next.reshape(shape),
+            c.reshape(shape),
+            args.discount,
+        )
         q = critic.apply(critic_params, s, action)
         critic_loss = 0.5 * jnp.mean(jnp.square(q - jax.lax.stop_gradient(g.reshape(-1))))
 
         o_mean, o_std = policy.apply(policy_params, s)
         mpo, stats = mpo_loss(duals, o_mean, o_std, t_mean, t_std, sampled, q_improve, args)
-        stats.update({"losses/critic_loss": critic_loss, "critic/q_mean": jnp.mean(q),
-                      "critic/target_mean": jnp.mean(g), "critic/retrace_c_mean": jnp.mean(c)})
+        stats.update(
+            {
+                "losses/critic_loss": critic_loss,
+                "critic/q_mean": jnp.mean(q),
+                "critic/target_mean": jnp.mean(g),
+                "critic/retrace_c_mean": jnp.mean(c),
+            }
+        )
         return mpo + critic_loss, stats
 
     grad_fn = jax.grad(policy_losses, argnums=(0, 1, 2), has_aux=True)
@@ -840,8 +915,9 @@ def make_learner(args: Args, env) -> Learner:
         # uses its own items' rows, so the averaged update is the one on the concatenated batch.
         noise = jax.random.normal(key, (args.num_action_samples, dev.count * B * R, act_size))
         noise = jnp.take(noise.reshape(args.num_action_samples, dev.count, B * R, act_size), dev.index(), axis=1)
-        (g_pi, g_q, g_dual), stats = grad_fn(ts.policy_params, ts.critic_params, ts.duals,
-                                             ts.target_policy_params, ts.target_critic_params, batch, noise)
+        (g_pi, g_q, g_dual), stats = grad_fn(
+            ts.policy_params, ts.critic_params, ts.duals, ts.target_policy_params, ts.target_critic_params, batch, noise
+        )
         g_pi, g_q, g_dual, stats = dev.mean((g_pi, g_q, g_dual, stats))
         up, policy_opt = policy_tx.update(g_pi, ts.policy_opt, ts.policy_params)
         policy_params = optax.apply_updates(ts.policy_params, up)
@@ -851,11 +927,17 @@ def make_learner(args: Args, env) -> Learner:
         duals = clip_duals(optax.apply_updates(ts.duals, up))
         steps = ts.policy_steps + 1
         period = args.target_update_period
-        ts = ts._replace(policy_params=policy_params, critic_params=critic_params, duals=duals,
-                         policy_opt=policy_opt, critic_opt=critic_opt, dual_opt=dual_opt,
-                         target_policy_params=optax.periodic_update(policy_params, ts.target_policy_params, steps, period),
-                         target_critic_params=optax.periodic_update(critic_params, ts.target_critic_params, steps, period),
-                         policy_steps=steps)
+        ts = ts._replace(
+            policy_params=policy_params,
+            critic_params=critic_params,
+            duals=duals,
+            policy_opt=policy_opt,
+            critic_opt=critic_opt,
+            dual_opt=dual_opt,
+            target_policy_params=optax.periodic_update(policy_params, ts.target_policy_params, steps, period),
+            target_critic_params=optax.periodic_update(critic_params, ts.target_critic_params, steps, period),
+            policy_steps=steps,
+        )
         return ts, stats
 
     def policy_sample(ts: TrainState, key):
@@ -888,16 +970,19 @@ def make_learner(args: Args, env) -> Learner:
         metrics = {**_masked_mean(m_stats, m_ok), **_masked_mean(p_stats, p_ok)}
         finished = dev.sum(finished)  # episode counts and returns of all devices' actors
         episodes = finished["episodes"]
-        metrics.update({
-            "perf/model_updates": jnp.sum(m_ok), "perf/policy_updates": jnp.sum(p_ok),
-            "charts/episodes_this_iter": episodes,
-            "charts/episode_length": finished["lengths"] / jnp.maximum(episodes, 1),
-            "charts/terminations": dev.sum(jnp.sum(traj["terminal"])),
-            "replay/model_size": dev.sum(ts.model_replay.size),
-            "replay/model_eligible": dev.sum(jnp.sum(replay_eligible(ts.model_replay, args.n_max))),
-            "replay/policy_size": dev.sum(ts.policy_replay.size),
-            "replay/policy_eligible": dev.sum(jnp.sum(replay_eligible(ts.policy_replay, args.m_max))),
-        })
+        metrics.update(
+            {
+                "perf/model_updates": jnp.sum(m_ok),
+                "perf/policy_updates": jnp.sum(p_ok),
+                "charts/episodes_this_iter": episodes,
+                "charts/episode_length": finished["lengths"] / jnp.maximum(episodes, 1),
+                "charts/terminations": dev.sum(jnp.sum(traj["terminal"])),
+                "replay/model_size": dev.sum(ts.model_replay.size),
+                "replay/model_eligible": dev.sum(jnp.sum(replay_eligible(ts.model_replay, args.n_max))),
+                "replay/policy_size": dev.sum(ts.policy_replay.size),
+                "replay/policy_eligible": dev.sum(jnp.sum(replay_eligible(ts.policy_replay, args.m_max))),
+            }
+        )
         for i, t in enumerate(tasks):
             metrics[f"task/{t}_return"] = finished["returns"][i] / jnp.maximum(episodes, 1)
             metrics[f"task/{t}_step_reward"] = finished["step_rewards"][i] / (N * T)
@@ -906,8 +991,19 @@ def make_learner(args: Args, env) -> Learner:
     if args.num_seeds > 1:  # S independent learners: every leaf gains a leading seed axis
         init, iteration = jax.vmap(init), jax.vmap(iteration)  # init then takes the seeds' keys [S, 2]
     layer = parallel.data_parallel(init, iteration, SHARDED_FIELDS, D)
-    return Learner(layer.init, layer.iteration, model_step, policy_step, model_sample, policy_sample, model_update,
-                   policy_update, D, layer.sharding, layer.distribute)
+    return Learner(
+        layer.init,
+        layer.iteration,
+        model_step,
+        policy_step,
+        model_sample,
+        policy_sample,
+        model_update,
+        policy_update,
+        D,
+        layer.sharding,
+        layer.distribute,
+    )
 
 
 def seed_state(ts: TrainState, i: int) -> TrainState:
@@ -930,20 +1026,54 @@ SHARDED_FIELDS = ("env_state", "ep_return", "ep_length", "model_replay", "policy
 # =============================================================================================
 def validate_args(args: Args) -> None:
     """Raise a one-line ValueError for settings that cannot run."""
-    common.check_flags(args, positive=[
-        "num_envs", "traj_len", "model_replay_size", "policy_replay_size", "n_max", "m_max", "batch_size",
-        "total_episodes", "num_action_samples", "target_update_period", "snapshot_every_episodes", "eval_rollouts",
-        "samples_per_insert", "model_lr", "policy_lr", "critic_lr", "dual_lr", "eta_r", "epsilon", "epsilon_mean",
-        "epsilon_stddev", "policy_init_scale"],
-        non_negative=["max_iterations", "checkpoint_every", "checkpoint_every_s", "stop_after_s", "eval_snapshot_chunk",
-                      "eval_every_snapshots", "policy_steps_ratio", "behaviour_novelty_threshold"],
-        unit_interval=["discount", "retrace_lambda"])
+    common.check_flags(
+        args,
+        positive=[
+            "num_envs",
+            "traj_len",
+            "model_replay_size",
+            "policy_replay_size",
+            "n_max",
+            "m_max",
+            "batch_size",
+            "total_episodes",
+            "num_action_samples",
+            "target_update_period",
+            "snapshot_every_episodes",
+            "eval_rollouts",
+            "samples_per_insert",
+            "model_lr",
+            "policy_lr",
+            "critic_lr",
+            "dual_lr",
+            "eta_r",
+            "epsilon",
+            "epsilon_mean",
+            "epsilon_stddev",
+            "policy_init_scale",
+        ],
+        non_negative=[
+            "max_iterations",
+            "checkpoint_every",
+            "checkpoint_every_s",
+            "stop_after_s",
+            "eval_snapshot_chunk",
+            "eval_every_snapshots",
+            "policy_steps_ratio",
+            "behaviour_novelty_threshold",
+        ],
+        unit_interval=["discount", "retrace_lambda"],
+    )
     if args.batch_size > min(args.model_replay_size, args.policy_replay_size):
-        raise ValueError(f"--batch-size {args.batch_size} exceeds a replay size "
-                         f"({args.model_replay_size}, {args.policy_replay_size})")
+        raise ValueError(
+            f"--batch-size {args.batch_size} exceeds a replay size "
+            f"({args.model_replay_size}, {args.policy_replay_size})"
+        )
     if args.num_envs > args.model_replay_size:
-        raise ValueError(f"--num-envs {args.num_envs} exceeds --model-replay-size "
-                         f"{args.model_replay_size}: one collect must fit into D_M")
+        raise ValueError(
+            f"--num-envs {args.num_envs} exceeds --model-replay-size "
+            f"{args.model_replay_size}: one collect must fit into D_M"
+        )
     if args.episode_length is not None and args.episode_length <= 0:
         raise ValueError(f"--episode-length must be positive, got {args.episode_length}")
     if args.num_devices < 0:
@@ -951,18 +1081,24 @@ def validate_args(args: Args) -> None:
     d = parallel.num_devices(args.num_devices)
     for name in ["num_envs", "batch_size", "model_replay_size", "policy_replay_size"]:
         if getattr(args, name) % d:
-            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)} is not divisible by "
-                             f"--num-devices {d}: every device holds an equal share")
+            raise ValueError(
+                f"--{name.replace('_', '-')} {getattr(args, name)} is not divisible by "
+                f"--num-devices {d}: every device holds an equal share"
+            )
     if d > jax.device_count():
         raise ValueError(f"--num-devices {d} but only {jax.device_count()} device(s) visible")
     if args.num_seeds < 1:
         raise ValueError(f"--num-seeds must be positive, got {args.num_seeds}")
     if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
-        raise ValueError("--track logs one W&B run per process: use --num-seeds 1 with --track "
-                         "(TensorBoard gets every seed's logs either way)")
+        raise ValueError(
+            "--track logs one W&B run per process: use --num-seeds 1 with --track "
+            "(TensorBoard gets every seed's logs either way)"
+        )
     if args.num_seeds > 1 and d > 1:
-        raise ValueError(f"--num-seeds {args.num_seeds} runs its seeds on one device; pass --num-devices 1 "
-                         "(or one seed per process with --num-devices)")
+        raise ValueError(
+            f"--num-seeds {args.num_seeds} runs its seeds on one device; pass --num-devices 1 "
+            "(or one seed per process with --num-devices)"
+        )
 
 
 def parse_env_config(items: Sequence[str]) -> dict:
@@ -1023,20 +1159,30 @@ def mean_policy_fn(obs_bounds):
 
 def evaluate_snapshots(env, obs_bounds, params, key, num_rollouts: int, snapshot_chunk: int) -> dict:
     """Task returns of the stacked snapshot `params` on every task of `env` (common's protocol)."""
-    return common.evaluate_policies(env, mean_policy_fn(obs_bounds), params, key, num_rollouts=num_rollouts,
-                                    snapshot_chunk=snapshot_chunk or None)
+    return common.evaluate_policies(
+        env, mean_policy_fn(obs_bounds), params, key, num_rollouts=num_rollouts, snapshot_chunk=snapshot_chunk or None
+    )
 
 
 def evaluate_run(run_dir: str, args: Args) -> dict:
     """Evaluate a run's whole bank: writes timeline.csv/png, behaviour.csv, behaviour_map.png (and videos) into run_dir."""
     bank = common.load_bank(os.path.join(run_dir, "bank"))
-    saved = dataclasses.replace(args_from_config(bank.config, os.path.join(run_dir, "bank")),
-                                num_devices=0)  # evaluation runs on one device
+    saved = dataclasses.replace(
+        args_from_config(bank.config, os.path.join(run_dir, "bank")), num_devices=0
+    )  # evaluation runs on one device
     env, _ = get_learner(saved)  # the training run's env object: its compiled evaluator is reused
     policy_fn = mean_policy_fn(bank.obs_bounds)
-    results = common.evaluate_bank(run_dir, env, bank, policy_fn, jax.random.PRNGKey(saved.seed), args.eval_rollouts,
-                                   args.eval_snapshot_chunk, title=f"SelMo {bank.env}",
-                                   novelty_threshold=args.behaviour_novelty_threshold)
+    results = common.evaluate_bank(
+        run_dir,
+        env,
+        bank,
+        policy_fn,
+        jax.random.PRNGKey(saved.seed),
+        args.eval_rollouts,
+        args.eval_snapshot_chunk,
+        title=f"SelMo {bank.env}",
+        novelty_threshold=args.behaviour_novelty_threshold,
+    )
     if args.capture_video:
         common.write_snapshot_videos(run_dir, env, bank, results, policy_fn, args.video_at_episodes, args.video_best_on)
     return results
@@ -1072,16 +1218,19 @@ def train(args: Args, progress: bool = True) -> str:
     # Committed to the device(s) like a restored state, so a resumed run hits the same compiled code.
     keys = [jax.random.PRNGKey(a.seed) for a in seed_args]
     ts = jax.device_put(learner.init(keys[0] if S == 1 else jnp.stack(keys)), learner.sharding)
-    hosts = [dict(iteration=0, episodes=0, env_steps=0, wall_time=0.0, bank_count=0, last_snapshot_episodes=-1)
-             for _ in run_dirs]
+    hosts = [
+        dict(iteration=0, episodes=0, env_steps=0, wall_time=0.0, bank_count=0, last_snapshot_episodes=-1)
+        for _ in run_dirs
+    ]
     if resuming:
         ts, hosts[0] = common.restore_checkpoint(args.resume, ts, "selmo_mjx.py", step)
         common.bank_truncate(bank_paths[0], hosts[0]["bank_count"])  # drop snapshots taken after that checkpoint
         common.write_run_config(args.resume, args)  # with the flags this resume changed, for the next one
     else:
         for path, a in zip(bank_paths, seed_args):
-            common.bank_create(path, args.env, env.observation_bounds, common.run_config(a),
-                               common.code_version(__file__))
+            common.bank_create(
+                path, args.env, env.observation_bounds, common.run_config(a), common.code_version(__file__)
+            )
 
     with common.session(seed_args, run_dirs, "selmo_mjx.py", resuming, progress) as run:
         # What an iteration takes, for eta_max and the line a stop signal prints: on a CPU the estimate
@@ -1090,10 +1239,16 @@ def train(args: Args, progress: bool = True) -> str:
         run.iteration_s = estimate
         if progress:  # compiling takes ~1 min on a GPU and several on a CPU: say so before the wait
             size = f"{args.num_envs} actors x {args.traj_len} steps, {k_model} model + {k_policy} policy steps"
-            print(f"run director{'y' if S == 1 else 'ies'}: {', '.join(run_dirs)}\ncompiling one iteration ("
-                  + (size if S == 1 else f"{S} seeds, each {size}") + f") on {jax.devices()[0].device_kind} ...", flush=True)
+            print(
+                f"run director{'y' if S == 1 else 'ies'}: {', '.join(run_dirs)}\ncompiling one iteration ("
+                + (size if S == 1 else f"{S} seeds, each {size}")
+                + f") on {jax.devices()[0].device_kind} ...",
+                flush=True,
+            )
             if jax.default_backend() == "cpu":  # an iteration is minutes here: say how many before the first
-                print(cpu_expectation(args, env.episode_length, hosts[0]["iteration"], hosts[0]["episodes"]), flush=True)
+                print(
+                    cpu_expectation(args, env.episode_length, hosts[0]["iteration"], hosts[0]["episodes"]), flush=True
+                )
         iteration_fn = run.compiled(learner.iteration, ts, step=hosts[0]["iteration"])
         if progress:
             print(f"compiled in {run.compile_s:.0f} s", flush=True)
@@ -1105,8 +1260,9 @@ def train(args: Args, progress: bool = True) -> str:
             host["last_snapshot_episodes"] = host["episodes"]
             if args.eval_every_snapshots and (host["bank_count"] - 1) % args.eval_every_snapshots == 0:
                 # One snapshot per job (chunk 1): one compiled evaluator for the whole run.
-                res = evaluate_snapshots(env, env.observation_bounds, params, keys[i], args.eval_rollouts,
-                                         snapshot_chunk=1)
+                res = evaluate_snapshots(
+                    env, env.observation_bounds, params, keys[i], args.eval_rollouts, snapshot_chunk=1
+                )
                 for t in env.task_names:
                     run.writers[i].add_scalar(f"timeline/{t}_return", float(res[f"{t}_mean"][0]), host["episodes"])
                 run.writers[i].add_scalar("timeline/episode_length", float(res["length_mean"][0]), host["episodes"])
@@ -1120,15 +1276,19 @@ def train(args: Args, progress: bool = True) -> str:
         # The bar shows at once what runs until the first iteration reports (minutes on a CPU).
         bar = run.progress_bar(S * args.total_episodes, episodes_done(), unit="ep")
         if hosts[0]["last_snapshot_episodes"] < 0:
-            bar.set_postfix_str("evaluating the initial policy" if args.eval_every_snapshots else "saving the initial policy")
+            bar.set_postfix_str(
+                "evaluating the initial policy" if args.eval_every_snapshots else "saving the initial policy"
+            )
             for i in range(S):
                 snapshot(ts, i)  # the initial policy: episode 0 of every emergence timeline
 
         t_invocation = time.time()
 
         def finished() -> bool:
-            return (min(h["episodes"] for h in hosts) >= args.total_episodes
-                    or 0 < args.max_iterations <= hosts[0]["iteration"])
+            return (
+                min(h["episodes"] for h in hosts) >= args.total_episodes
+                or 0 < args.max_iterations <= hosts[0]["iteration"]
+            )
 
         def done() -> bool:
             return finished() or 0 < args.stop_after_s <= time.time() - t_invocation or bool(run.stop_signal())
@@ -1159,8 +1319,9 @@ def train(args: Args, progress: bool = True) -> str:
             # Each learner's own rate (their sum is neither one's), of the whole process (all seeds).
             model_updates = float(np.sum(all_metrics["perf/model_updates"]))
             policy_updates = float(np.sum(all_metrics["perf/policy_updates"]))
-            run.log_perf(it, dt, S * args.num_envs * args.traj_len, model_updates=model_updates,
-                         policy_updates=policy_updates)
+            run.log_perf(
+                it, dt, S * args.num_envs * args.traj_len, model_updates=model_updates, policy_updates=policy_updates
+            )
             if run.checkpoint_due(it) and not done():
                 checkpoint(ts)
             bar.update(episodes_done() - bar.n)
@@ -1169,14 +1330,20 @@ def train(args: Args, progress: bool = True) -> str:
             run.iteration_s = learning[0] / learning[1] if learning[1] else estimate or dt
             # tqdm's ETA assumes this iteration's episode count, far too many while OP3 still falls;
             # the bound assumes full-length episodes from now on.
-            iterations_left = math.ceil(max(args.total_episodes - min(h["episodes"] for h in hosts), 0)
-                                        * env.episode_length / (args.num_envs * args.traj_len))
+            iterations_left = math.ceil(
+                max(args.total_episodes - min(h["episodes"] for h in hosts), 0)
+                * env.episode_length
+                / (args.num_envs * args.traj_len)
+            )
             first = all_metrics if S == 1 else {k: v[0] for k, v in all_metrics.items()}
-            bar.set_postfix(it=it, ep_len=f"{float(first['charts/episode_length']):.0f}",
-                            r_cur=f"{float(first['curiosity/reward_mean']):.3f}",
-                            sps=f"{S * args.num_envs * args.traj_len / dt:.0f}",
-                            ups=f"{model_updates / dt:.0f}+{policy_updates / dt:.0f}",
-                            eta_max=bar.format_interval(iterations_left * run.iteration_s))
+            bar.set_postfix(
+                it=it,
+                ep_len=f"{float(first['charts/episode_length']):.0f}",
+                r_cur=f"{float(first['curiosity/reward_mean']):.3f}",
+                sps=f"{S * args.num_envs * args.traj_len / dt:.0f}",
+                ups=f"{model_updates / dt:.0f}+{policy_updates / dt:.0f}",
+                eta_max=bar.format_interval(iterations_left * run.iteration_s),
+            )
         if hosts[0]["iteration"] != start_iteration or not resuming:
             checkpoint(ts)
     run.raise_if_stopped(hosts[0]["iteration"])
@@ -1194,23 +1361,38 @@ QUICK_LOOK_ENVS = {"jaco": 32}
 def cpu_iteration_s(args: Args) -> float:
     """What an iteration of `args` takes on 2 CPU cores (`common.cpu_iteration_s`)."""
     k_model, k_policy = learner_steps(args)
-    return common.cpu_iteration_s(args.env, args.num_envs, args.traj_len, args.batch_size,
-                                  [(k_model, args.model_replay_size), (k_policy, args.policy_replay_size)])
+    return common.cpu_iteration_s(
+        args.env,
+        args.num_envs,
+        args.traj_len,
+        args.batch_size,
+        [(k_model, args.model_replay_size), (k_policy, args.policy_replay_size)],
+    )
 
 
 def cpu_expectation(args: Args, episode_length: int, iterations_done: int = 0, episodes_done: int = 0) -> str:
     """Two lines, printed before compiling on a CPU: what an iteration and the rest of the run
     (to --total-episodes or --max-iterations) will take (`cpu_iteration_s`), and the flags of a
     quick look."""
-    iterations = math.ceil(max(args.total_episodes - episodes_done, 0) * episode_length / (args.num_envs * args.traj_len))
+    iterations = math.ceil(
+        max(args.total_episodes - episodes_done, 0) * episode_length / (args.num_envs * args.traj_len)
+    )
     if args.max_iterations:
         iterations = min(iterations, max(args.max_iterations - iterations_done, 0))
     quick = {**QUICK_LOOK, "num_envs": QUICK_LOOK_ENVS.get(args.env, QUICK_LOOK["num_envs"])}
-    hang = ("; JACO above 64 envs has hung on 2 cores (docs/troubleshooting.md)"
-            if args.env == "jaco" and args.num_envs > 64 else "")
-    return common.cpu_expectation(f"selmo_mjx.py --env {args.env}", iterations, quick, hang,
-                                  iteration_s=cpu_iteration_s(args),
-                                  quick_iteration_s=cpu_iteration_s(Args(env=args.env, **quick)))
+    hang = (
+        "; JACO above 64 envs has hung on 2 cores (docs/troubleshooting.md)"
+        if args.env == "jaco" and args.num_envs > 64
+        else ""
+    )
+    return common.cpu_expectation(
+        f"selmo_mjx.py --env {args.env}",
+        iterations,
+        quick,
+        hang,
+        iteration_s=cpu_iteration_s(args),
+        quick_iteration_s=cpu_iteration_s(Args(env=args.env, **quick)),
+    )
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:

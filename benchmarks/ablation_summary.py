@@ -37,10 +37,13 @@ def summarise(run_dir: str) -> dict:
     out = {"run": os.path.basename(os.path.normpath(run_dir))}
     if "charts/episodes" not in s:
         return {**out, "iterations": 0}
-    out.update(iterations=s["charts/episodes"]["steps"][-1], episodes=int(s["charts/episodes"]["values"][-1]),
-               iteration_s=float(np.median(s["perf/iteration_s"]["values"])) if "perf/iteration_s" in s else None,
-               model_updates=int(np.sum(s.get("perf/model_updates", {}).get("values", []))),
-               policy_updates=int(np.sum(s.get("perf/policy_updates", {}).get("values", []))))
+    out.update(
+        iterations=s["charts/episodes"]["steps"][-1],
+        episodes=int(s["charts/episodes"]["values"][-1]),
+        iteration_s=float(np.median(s["perf/iteration_s"]["values"])) if "perf/iteration_s" in s else None,
+        model_updates=int(np.sum(s.get("perf/model_updates", {}).get("values", []))),
+        policy_updates=int(np.sum(s.get("perf/policy_updates", {}).get("values", []))),
+    )
     for task in ("lift_red", "lift_blue", "reach_red", "move_red"):
         tl = s.get(f"timeline/{task}_return")
         if tl:
@@ -53,8 +56,9 @@ def summarise(run_dir: str) -> dict:
         tr = s.get(f"task/{task}_return")
         if tr:
             out[f"train_{task}_max"] = float(np.max(tr["values"]))
-    out.update(pi_stddev=last("mpo/pi_stddev"), reward_mean=last("curiosity/reward_mean"),
-               model_loss=last("losses/model_loss"))
+    out.update(
+        pi_stddev=last("mpo/pi_stddev"), reward_mean=last("curiosity/reward_mean"), model_loss=last("losses/model_loss")
+    )
     shares = {t.split("/", 1)[1]: last(t) for t in s if t.startswith("curiosity_share/")}
     out["top_shares"] = dict(sorted(shares.items(), key=lambda kv: -kv[1])[:5])
     return out
@@ -68,13 +72,15 @@ def main() -> None:
     rows = [summarise(r) for r in a.runs]
     for r in rows:
         shares = " ".join(f"{k}={v:.2f}" for k, v in r.get("top_shares", {}).items())
-        print(f"{r['run']}: it={r.get('iterations')} ep={r.get('episodes')} s/it={r.get('iteration_s') or 0:.2f} "
-              f"updates={r.get('model_updates')}+{r.get('policy_updates')} "
-              f"lift_red(timeline max {r.get('timeline_lift_red_max', float('nan')):.1f} at {r.get('timeline_lift_red_max_at')}, "
-              f"smoothed {r.get('timeline_lift_red_smoothed_max', float('nan')):.1f}, "
-              f">={LIFT:g} at {r.get(f'timeline_lift_red_ge{LIFT:g}_at')}) train_lift_max={r.get('train_lift_red_max', float('nan')):.2f} "
-              f"reach_red_max={r.get('timeline_reach_red_max', float('nan')):.1f} std={r.get('pi_stddev', float('nan')):.3f} "
-              f"r={r.get('reward_mean', float('nan')):.3f} shares: {shares}")
+        print(
+            f"{r['run']}: it={r.get('iterations')} ep={r.get('episodes')} s/it={r.get('iteration_s') or 0:.2f} "
+            f"updates={r.get('model_updates')}+{r.get('policy_updates')} "
+            f"lift_red(timeline max {r.get('timeline_lift_red_max', float('nan')):.1f} at {r.get('timeline_lift_red_max_at')}, "
+            f"smoothed {r.get('timeline_lift_red_smoothed_max', float('nan')):.1f}, "
+            f">={LIFT:g} at {r.get(f'timeline_lift_red_ge{LIFT:g}_at')}) train_lift_max={r.get('train_lift_red_max', float('nan')):.2f} "
+            f"reach_red_max={r.get('timeline_reach_red_max', float('nan')):.1f} std={r.get('pi_stddev', float('nan')):.3f} "
+            f"r={r.get('reward_mean', float('nan')):.3f} shares: {shares}"
+        )
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=1)

@@ -104,8 +104,13 @@ def update_matmul_flops(args: selmo_mjx.Args, obs: int, act: int, episode_length
     model = (obs + act, 256, 256, obs)
     policy = (obs, 256, 256, 128, 2 * act)
     critic = (obs + act, 512, 512, 256, 1)
-    return (mlp_flops(b * t, model, 3) + mlp_flops(rows, policy, 1) + mlp_flops(n * rows + b * t, critic, 1)
-            + mlp_flops(b * t, critic, 3) + mlp_flops(b * t, policy, 3))
+    return (
+        mlp_flops(b * t, model, 3)
+        + mlp_flops(rows, policy, 1)
+        + mlp_flops(n * rows + b * t, critic, 1)
+        + mlp_flops(b * t, critic, 3)
+        + mlp_flops(b * t, policy, 3)
+    )
 
 
 def filled_state(args: selmo_mjx.Args):
@@ -114,13 +119,19 @@ def filled_state(args: selmo_mjx.Args):
     ts = learner.init(jax.random.PRNGKey(0))
 
     def fill(replay, key):
-        data = {k: jax.random.uniform(jax.random.fold_in(key, i), v.shape, v.dtype, -1.0, 1.0)
-                for i, (k, v) in enumerate(replay.data.items())}
+        data = {
+            k: jax.random.uniform(jax.random.fold_in(key, i), v.shape, v.dtype, -1.0, 1.0)
+            for i, (k, v) in enumerate(replay.data.items())
+        }
         data = {**data, **{k: jnp.zeros_like(data[k]) for k in ("terminal", "truncation") if k in data}}
-        return replay._replace(data=data, count=jnp.zeros_like(replay.count), size=jnp.asarray(replay.count.shape[0], replay.size.dtype))
+        return replay._replace(
+            data=data, count=jnp.zeros_like(replay.count), size=jnp.asarray(replay.count.shape[0], replay.size.dtype)
+        )
 
-    ts = ts._replace(model_replay=fill(ts.model_replay, jax.random.PRNGKey(1)),
-                     policy_replay=fill(ts.policy_replay, jax.random.PRNGKey(2)))
+    ts = ts._replace(
+        model_replay=fill(ts.model_replay, jax.random.PRNGKey(1)),
+        policy_replay=fill(ts.policy_replay, jax.random.PRNGKey(2)),
+    )
     return env, learner, ts
 
 
@@ -155,9 +166,17 @@ def bench_learner(env_name: str, a: Args) -> dict:
             jax.block_until_ready(ok)
     rate = n / dt
     p = peak(a.matmul_precision)
-    return {"part": "learner", "env": env_name, "updates_per_s": rate, "flops_per_update": flops,
-            "matmul_fraction": (flops * rate / p) if (flops and p) else None, "precision": a.matmul_precision,
-            "batch": args.batch_size, "traj_len": args.traj_len, "device": card()}
+    return {
+        "part": "learner",
+        "env": env_name,
+        "updates_per_s": rate,
+        "flops_per_update": flops,
+        "matmul_fraction": (flops * rate / p) if (flops and p) else None,
+        "precision": a.matmul_precision,
+        "batch": args.batch_size,
+        "traj_len": args.traj_len,
+        "device": card(),
+    }
 
 
 def bench_loop(env_name: str, a: Args) -> dict:
@@ -173,35 +192,58 @@ def bench_loop(env_name: str, a: Args) -> dict:
     dt = time.perf_counter() - t0
     k_model, k_policy = selmo_mjx.learner_steps(args)
     per_1k = 1000 * dt / max(episodes, 1.0)
-    return {"part": "loop", "env": env_name, "num_envs": args.num_envs, "k_model": k_model, "k_policy": k_policy,
-            "iteration_s": dt / a.loop_iterations, "episodes_per_iteration": episodes / a.loop_iterations,
-            "s_per_1k_episodes": per_1k, "projected_1e5_min": per_1k * 100 / 60,
-            "env_steps_per_s": args.num_envs * args.traj_len * a.loop_iterations / dt,
-            "updates_per_s": k_policy * a.loop_iterations / dt, "episode_length": args.episode_length
-            or envs.make(env_name).episode_length, "traj_len": args.traj_len, "device": card()}
+    return {
+        "part": "loop",
+        "env": env_name,
+        "num_envs": args.num_envs,
+        "k_model": k_model,
+        "k_policy": k_policy,
+        "iteration_s": dt / a.loop_iterations,
+        "episodes_per_iteration": episodes / a.loop_iterations,
+        "s_per_1k_episodes": per_1k,
+        "projected_1e5_min": per_1k * 100 / 60,
+        "env_steps_per_s": args.num_envs * args.traj_len * a.loop_iterations / dt,
+        "updates_per_s": k_policy * a.loop_iterations / dt,
+        "episode_length": args.episode_length or envs.make(env_name).episode_length,
+        "traj_len": args.traj_len,
+        "device": card(),
+    }
 
 
 def markdown(rows: list[dict], a: Args) -> str:
     devices = sorted({f"{r['device']} (jax {r.get('jax', '?')})" for r in rows})
     commands = sorted({r.get("command", "?") for r in rows})
-    lines = [f"Measured {datetime.date.today()} on {', '.join(devices)} with "
-             + ", ".join(f"`{c}`" for c in commands) + ".", ""]
+    lines = [
+        f"Measured {datetime.date.today()} on {', '.join(devices)} with " + ", ".join(f"`{c}`" for c in commands) + ".",
+        "",
+    ]
     env_rows = [r for r in rows if r.get("part") == "envs"]
     if env_rows:
         ref = {r["num_envs"]: r["steps_per_s"] for r in env_rows if r["env"] == "humanoid"}
-        lines += ["(a) env control steps/s (training wrappers, random actions, 20-step scans)", "",
-                  "| env | " + " | ".join(str(s) for s in a.sizes) + " | ratio to humanoid at the largest |",
-                  "| --- |" + " --- |" * (len(a.sizes) + 1)]
+        lines += [
+            "(a) env control steps/s (training wrappers, random actions, 20-step scans)",
+            "",
+            "| env | " + " | ".join(str(s) for s in a.sizes) + " | ratio to humanoid at the largest |",
+            "| --- |" + " --- |" * (len(a.sizes) + 1),
+        ]
         for name in dict.fromkeys(r["env"] for r in env_rows):
             by = {r["num_envs"]: r["steps_per_s"] for r in env_rows if r["env"] == name}
             big = max(by)
             ratio = f"{by[big] / ref[big]:.2f}" if big in ref else "-"
-            lines.append(f"| {name} | " + " | ".join(f"{by[s] / 1e3:.0f}K" if s in by else "-" for s in a.sizes) + f" | {ratio} |")
+            lines.append(
+                f"| {name} | "
+                + " | ".join(f"{by[s] / 1e3:.0f}K" if s in by else "-" for s in a.sizes)
+                + f" | {ratio} |"
+            )
         lines.append("")
     learn = [r for r in rows if r.get("part") == "learner"]
     if learn:
-        lines += ["(b) SelMo learner, one update = one world-model step + one MPO policy/critic step (B = 64 x T = 50)", "",
-                  "| env | updates/s | matmul GFLOP/update (analytic) | fraction of dense matmul peak |", "| --- | --- | --- | --- |"]
+        lines += [
+            "(b) SelMo learner, one update = one world-model step + one MPO policy/critic step (B = 64 x T = 50)",
+            "",
+            "| env | updates/s | matmul GFLOP/update (analytic) | fraction of dense matmul peak |",
+            "| --- | --- | --- | --- |",
+        ]
         for r in learn:
             fl = f"{r['flops_per_update'] / 1e9:.1f}" if r["flops_per_update"] else "-"
             fr = f"{100 * r['matmul_fraction']:.0f}% ({r['precision']})" if r["matmul_fraction"] else "-"
@@ -209,17 +251,22 @@ def markdown(rows: list[dict], a: Args) -> str:
         lines.append("")
     loop = [r for r in rows if r.get("part") == "loop"]
     if loop:
-        lines += ["(c) the real selmo_mjx.py iteration at the default ratio (full replays)", "",
-                  "| env | num_envs | K model = K policy | s / iteration | episodes / iteration (measured) | "
-                  "projected 1e5 episodes at the measured length | at full-length episodes |",
-                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        lines += [
+            "(c) the real selmo_mjx.py iteration at the default ratio (full replays)",
+            "",
+            "| env | num_envs | K model = K policy | s / iteration | episodes / iteration (measured) | "
+            "projected 1e5 episodes at the measured length | at full-length episodes |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+        ]
         for r in loop:
             # The measured episodes come from the untrained policy (OP3 falls within ~7 steps);
             # a run that has learned to stand finishes num_envs * T / episode_length per iteration.
             ep_len = r.get("episode_length") or envs.make(r["env"]).episode_length
             full = r["iteration_s"] * 1e5 * ep_len / (r["num_envs"] * r.get("traj_len", 50)) / 60
-            lines.append(f"| {r['env']} | {r['num_envs']} | {r['k_model']} | {r['iteration_s']:.2f} | "
-                         f"{r['episodes_per_iteration']:.0f} | {r['projected_1e5_min']:.1f} min | {full:.1f} min |")
+            lines.append(
+                f"| {r['env']} | {r['num_envs']} | {r['k_model']} | {r['iteration_s']:.2f} | "
+                f"{r['episodes_per_iteration']:.0f} | {r['projected_1e5_min']:.1f} min | {full:.1f} min |"
+            )
         lines.append("")
     return "\n".join(lines)
 

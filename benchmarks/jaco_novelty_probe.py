@@ -64,7 +64,9 @@ def grasp_and_stay(scene):
                 return act(d, t)
             held.setdefault("at", d.site_xpos[scene.site].copy())
             return scene.hand_to(d, held["at"], 1.0)
+
         return step
+
     return policy
 
 
@@ -76,7 +78,9 @@ def fit(obs_n, act, nxt_n, predict_delta, steps, seed=0):
 
     @jax.jit
     def step(params, opt, i):
-        grads = jax.grad(lambda p: jnp.mean(S.world_model_errors(p, model, obs_n[i], act[i], nxt_n[i], predict_delta)))(params)
+        grads = jax.grad(lambda p: jnp.mean(S.world_model_errors(p, model, obs_n[i], act[i], nxt_n[i], predict_delta)))(
+            params
+        )
         up, opt = tx.update(grads, opt, params)
         return optax.apply_updates(params, up), opt
 
@@ -94,12 +98,17 @@ def main():
     scene = Scene()
     b = behaviours(scene)
     stay = grasp_and_stay(scene)
-    train_sets = {"gaussian": rollouts(scene, b["gaussian"][2], 10, 400, 1),
-                  "held_uniform": rollouts(scene, b["held_uniform"][2], 10, 400, 2),
-                  "press": rollouts(scene, b["press"][2], 10, 400, 3),
-                  "grasp_stay": rollouts(scene, stay, 20, 200, 4)}
+    train_sets = {
+        "gaussian": rollouts(scene, b["gaussian"][2], 10, 400, 1),
+        "held_uniform": rollouts(scene, b["held_uniform"][2], 10, 400, 2),
+        "press": rollouts(scene, b["press"][2], 10, 400, 3),
+        "grasp_stay": rollouts(scene, stay, 20, 200, 4),
+    }
     lifts = rollouts(scene, b["grasp"][2], 20, 200, 5)
-    tests = {"random": rollouts(scene, b["gaussian"][2], 2, 400, 11), "press": rollouts(scene, b["press"][2], 2, 400, 13)}
+    tests = {
+        "random": rollouts(scene, b["gaussian"][2], 2, 400, 11),
+        "press": rollouts(scene, b["press"][2], 2, 400, 13),
+    }
     z, vz = OBS_SLICES["red_pos"].start + 2, OBS_SLICES["red_linvel"].start + 2
     half = scene.env._cube_half
     test_lifts = rollouts(scene, b["grasp"][2], 6, 200, 15)
@@ -110,8 +119,14 @@ def main():
     print("test states: " + ", ".join(f"{k} {len(v)}" for k, v in tests.items()))
 
     lo, hi = scene.env.observation_bounds
-    split = lambda x: (S.normalize_obs(jnp.asarray(x[:, :OBS_SIZE]), lo, hi), jnp.asarray(x[:, OBS_SIZE:OBS_SIZE + ACT]),  # noqa: E731
-                       S.normalize_obs(jnp.asarray(x[:, OBS_SIZE + ACT:]), lo, hi))
+
+    def split(x):
+        return (
+            S.normalize_obs(jnp.asarray(x[:, :OBS_SIZE]), lo, hi),
+            jnp.asarray(x[:, OBS_SIZE : OBS_SIZE + ACT]),
+            S.normalize_obs(jnp.asarray(x[:, OBS_SIZE + ACT :]), lo, hi),
+        )
+
     no_lift = np.concatenate(list(train_sets.values()))
     everything = np.concatenate([no_lift, lifts])
     touch = np.ones(OBS_SIZE, np.float32)
@@ -124,12 +139,19 @@ def main():
             sq = {k: errors(*split(v)) for k, v in tests.items()}
             for label, w in (("all dims", np.ones(OBS_SIZE, np.float32)), ("no touch", touch)):
                 for norm in (False, True):
-                    scale = np.asarray(S.reward_dim_scale(jnp.asarray(err_mean), jnp.asarray(w), a.floor)) if norm else 1.0
-                    r = {k: float(np.mean(S.curiosity_reward(jnp.asarray(v * scale), 10.0, True, jnp.asarray(w))))
-                         for k, v in sq.items()}
+                    scale = (
+                        np.asarray(S.reward_dim_scale(jnp.asarray(err_mean), jnp.asarray(w), a.floor)) if norm else 1.0
+                    )
+                    r = {
+                        k: float(np.mean(S.curiosity_reward(jnp.asarray(v * scale), 10.0, True, jnp.asarray(w))))
+                        for k, v in sq.items()
+                    }
                     name = f"{form}, {label}{', normalized' if norm else ''}"
-                    print(f"{name:36s} " + "  ".join(f"{k} {v:.3f}" for k, v in r.items())
-                          + f"   held/press {r['held cube'] / r['press']:.2f}")
+                    print(
+                        f"{name:36s} "
+                        + "  ".join(f"{k} {v:.3f}" for k, v in r.items())
+                        + f"   held/press {r['held cube'] / r['press']:.2f}"
+                    )
                     if label == "all dims" or norm:
                         for k in ("held cube", "press"):
                             weighted = sq[k] * scale * w

@@ -52,7 +52,7 @@ class Scene:
         q[6:9] += rng.uniform(0, c.finger_noise, 3)
         for i, pose in enumerate(self.spawn(key)):
             a = self.env._cube_qpos[i]
-            q[a:a + 7] = np.asarray(pose)
+            q[a : a + 7] = np.asarray(pose)
         d.qpos[:] = q
         mujoco.mj_forward(self.m, d)
         return d
@@ -68,10 +68,17 @@ class Scene:
         parts = [d.qpos[0:6], d.qvel[0:6], d.qpos[6:9], d.qvel[6:9], d.sensordata[e._touch_adr], pinch]
         for i in range(len(CUBES)):
             qa, va = e._cube_qpos[i], e._cube_qvel[i]
-            pos = d.qpos[qa:qa + 3]
-            angvel = d.xmat[e._cube_body[i]].reshape(3, 3) @ d.qvel[va + 3:va + 6]
-            parts += [pos - pinch, pos, d.qpos[qa + 3:qa + 7], d.qvel[va:va + 3], angvel, np.eye(5)[0],
-                      np.full(3, 2 * e._cube_half)]
+            pos = d.qpos[qa : qa + 3]
+            angvel = d.xmat[e._cube_body[i]].reshape(3, 3) @ d.qvel[va + 3 : va + 6]
+            parts += [
+                pos - pinch,
+                pos,
+                d.qpos[qa + 3 : qa + 7],
+                d.qvel[va : va + 3],
+                angvel,
+                np.eye(5)[0],
+                np.full(3, 2 * e._cube_half),
+            ]
         return np.concatenate(parts)
 
     def hand_to(self, d, target, fingers):
@@ -79,8 +86,12 @@ class Scene:
         jp, jr = np.zeros((3, self.m.nv)), np.zeros((3, self.m.nv))
         mujoco.mj_jacSite(self.m, d, jp, jr, self.site)
         rot = d.site_xmat[self.site].reshape(3, 3)
-        twist = np.concatenate([np.clip(2.0 * (target - d.site_xpos[self.site]), -0.1, 0.1),
-                                sum(np.cross(rot[:, i], self.hand_down[:, i]) for i in range(3))])
+        twist = np.concatenate(
+            [
+                np.clip(2.0 * (target - d.site_xpos[self.site]), -0.1, 0.1),
+                sum(np.cross(rot[:, i], self.hand_down[:, i]) for i in range(3)),
+            ]
+        )
         dq = np.linalg.lstsq(np.vstack([jp[:, :6], jr[:, :6]]), twist, rcond=None)[0]
         return np.concatenate([np.clip(dq / self.env._vmax[:6], -1, 1), np.full(3, fingers)])
 
@@ -99,13 +110,14 @@ def behaviours(scene):
             if t % 20 == 0:
                 held["a"] = rng.uniform(-1, 1, 9)
             return held["a"]
+
         return act
 
     def grasp(rng):
         goal = {}
 
         def act(d, t):
-            red = d.qpos[scene.env._cube_qpos[0]:scene.env._cube_qpos[0] + 3]
+            red = d.qpos[scene.env._cube_qpos[0] : scene.env._cube_qpos[0] + 3]
             if t == 0:
                 goal["xy"] = red[:2].copy()
             if t < 80:  # descend onto the cube, hand open
@@ -113,14 +125,20 @@ def behaviours(scene):
             if t < 110:  # close where the hand is
                 return scene.hand_to(d, d.site_xpos[scene.site].copy(), 1.0)
             return scene.hand_to(d, np.array([*goal["xy"], half + 0.25]), 1.0)  # lift
+
         return act
 
     def press(rng):
-        return lambda d, t: scene.hand_to(d, np.array([0.1 * (t >= 200), 0.1 * (t >= 200), -0.1]),
-                                          1.0 if (t // 50) % 2 else -1.0)
+        return lambda d, t: scene.hand_to(
+            d, np.array([0.1 * (t >= 200), 0.1 * (t >= 200), -0.1]), 1.0 if (t // 50) % 2 else -1.0
+        )
 
-    return {"gaussian": (10, 400, gaussian), "held_uniform": (10, 400, held_uniform), "grasp": (20, 200, grasp),
-            "press": (10, 400, press)}
+    return {
+        "gaussian": (10, 400, gaussian),
+        "held_uniform": (10, 400, held_uniform),
+        "grasp": (20, 200, grasp),
+        "press": (10, 400, press),
+    }
 
 
 def collect(scene, seed=0):
@@ -171,15 +189,21 @@ def main():
     touch = OBS_SLICES["fingertip_sensors"]
     for name in ("grasp", "press"):
         t = data[name][:, 81:][:, touch]
-        print(f"touch per finger, {name} steps with contact (N): median {np.median(t[t > 0]):.1f}, "
-              f"p99 {np.percentile(t[t > 0], 99):.1f}, max {t.max():.1f}")
-    bounds = {"reach": envs.make("jaco").observation_bounds,
-              "wide": envs.make("jaco", wide_observation_bounds=True).observation_bounds}
+        print(
+            f"touch per finger, {name} steps with contact (N): median {np.median(t[t > 0]):.1f}, "
+            f"p99 {np.percentile(t[t > 0], 99):.1f}, max {t.max():.1f}"
+        )
+    bounds = {
+        "reach": envs.make("jaco").observation_bounds,
+        "wide": envs.make("jaco", wide_observation_bounds=True).observation_bounds,
+    }
     for name, (lo, hi) in bounds.items():
         out = (nxt < lo) | (nxt > hi)
         per = {g: float(out[:, ix].mean()) for g, ix in groups().items()}
-        print(f"{name} bounds: outside {100 * out.mean():.3f}% of all values; by group (%): "
-              f"{', '.join(f'{g} {100 * v:.2f}' for g, v in per.items() if v > 0) or 'none'}")
+        print(
+            f"{name} bounds: outside {100 * out.mean():.3f}% of all values; by group (%): "
+            f"{', '.join(f'{g} {100 * v:.2f}' for g, v in per.items() if v > 0) or 'none'}"
+        )
 
     rng = np.random.default_rng(0)
     test = rng.permutation(len(allt))[:4000]
@@ -206,9 +230,11 @@ def main():
         sq = np.asarray(S.world_model_errors(params, model, o[test], aj[test], n[test], True))
         rel_z = OBS_SLICES["red_rel_pos"].start + 2
         e2 = (0.4 / (hi[red_z] - lo[red_z])) ** 2 + (0.4 / (hi[rel_z] - lo[rel_z])) ** 2
-        print(f"{name} bounds, world model after {a.wm_steps} steps: held-out mse {sq.mean():.4f}, "
-              f"reward {np.mean(np.tanh(10 * sq.mean(-1))):.3f}; a 0.2 m height error alone adds "
-              f"{np.tanh(10 * e2 / 72):.3f} to r")
+        print(
+            f"{name} bounds, world model after {a.wm_steps} steps: held-out mse {sq.mean():.4f}, "
+            f"reward {np.mean(np.tanh(10 * sq.mean(-1))):.3f}; a 0.2 m height error alone adds "
+            f"{np.tanh(10 * e2 / 72):.3f} to r"
+        )
         print(f"  share of the squared error, all steps: {fmt(shares(sq, slice(None)))}")
         print(f"  steps with contact ({contact.sum()}): {fmt(shares(sq, contact))}")
         print(f"  steps with the red cube lifted ({lifted.sum()}): {fmt(shares(sq, lifted))}")

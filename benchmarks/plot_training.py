@@ -44,8 +44,9 @@ def main(a: Args) -> None:
             ax.set_xlabel(xlabel)
             ax.set_ylabel(tag.split("/", 1)[1])
             ax.grid(alpha=0.3)
-    fig.suptitle(f"{os.path.basename(os.path.normpath(a.run_dir))}: per-iteration mean over the exploration rollouts",
-                 fontsize=9)
+    fig.suptitle(
+        f"{os.path.basename(os.path.normpath(a.run_dir))}: per-iteration mean over the exploration rollouts", fontsize=9
+    )
     fig.tight_layout()
     fig.savefig(a.out, dpi=100)
     print(a.out)

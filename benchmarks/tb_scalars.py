@@ -1,6 +1,6 @@
 """A run's TensorBoard scalars, read back without TensorBoard, for the benchmark scripts and tests.
 
-    python benchmarks/tb_scalars.py RUN_DIR [TAG_PREFIX...]     one JSON line per tag
+python benchmarks/tb_scalars.py RUN_DIR [TAG_PREFIX...]     one JSON line per tag
 """
 
 from __future__ import annotations
@@ -26,10 +26,10 @@ def read_scalars(run_dir: str | os.PathLike, prefixes: Sequence[str] = ()) -> di
         data = Path(path).read_bytes()
         pos = 0
         while pos + 12 <= len(data):  # record: u64 length, u32 crc, payload, u32 crc
-            (n,) = struct.unpack("<Q", data[pos:pos + 8])
+            (n,) = struct.unpack("<Q", data[pos : pos + 8])
             if pos + 12 + n + 4 > len(data):  # the last record, cut off by a kill: TensorBoard skips it too
                 break
-            event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
+            event = event_pb2.Event.FromString(data[pos + 12 : pos + 12 + n])
             for v in event.summary.value:
                 if v.HasField("simple_value") and (not prefixes or v.tag.startswith(tuple(prefixes))):
                     series = out.setdefault(v.tag, {"steps": [], "values": []})

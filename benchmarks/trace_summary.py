@@ -42,8 +42,9 @@ def busy_time(intervals) -> float:
 def summarise(trace: dict, top: int) -> str:
     events = trace["traceEvents"] if isinstance(trace, dict) else trace
     procs = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
-    threads = {(e["pid"], e["tid"]): e["args"]["name"] for e in events
-               if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    threads = {
+        (e["pid"], e["tid"]): e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "thread_name"
+    }
     lanes = collections.defaultdict(list)  # one line per device stream (kernels) or op/module row
     for e in events:
         if e.get("ph") == "X" and "dur" in e and any(k in str(procs.get(e.get("pid"), "")) for k in ("GPU", "TPU")):
@@ -53,9 +54,11 @@ def summarise(trace: dict, top: int) -> str:
         iv = [(float(e["ts"]), float(e["ts"]) + float(e["dur"])) for e in evs]
         span = max(e for _, e in iv) - min(s for s, _ in iv)
         busy = busy_time(iv)
-        lines.append(f"{procs[pid]} / {threads.get((pid, tid), tid)}: {len(evs)} events, span {span / 1e3:.2f} ms, "
-                     f"busy {busy / 1e3:.2f} ms ({100 * busy / max(span, 1e-9):.0f}%), "
-                     f"mean event {sum(e - s for s, e in iv) / len(iv):.1f} us")
+        lines.append(
+            f"{procs[pid]} / {threads.get((pid, tid), tid)}: {len(evs)} events, span {span / 1e3:.2f} ms, "
+            f"busy {busy / 1e3:.2f} ms ({100 * busy / max(span, 1e-9):.0f}%), "
+            f"mean event {sum(e - s for s, e in iv) / len(iv):.1f} us"
+        )
         by = collections.defaultdict(lambda: [0.0, 0])
         for e in evs:
             by[e["name"]][0] += float(e["dur"])

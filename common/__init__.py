@@ -18,27 +18,125 @@ answer before it. The names below are those the scripts, tests and docs use, e.g
 `common.load_bank(path)` and `common.export_bank(src, dst, stride=10)`.
 """
 
-from common.bank import Bank, BankError, bank_append, bank_check, bank_create, bank_truncate, code_version, export_bank, load_bank
-from common.behaviour import (MIN_PHASE_SNAPSHOTS, NOVELTY_THRESHOLD, auto_skill_indices, behaviour_descriptor_names,
-                              behaviour_distances, farthest_point_sampling, interval_skill_indices, novelty, pca_2d,
-                              segment_phases, standardise)
-from common.checkpoint import (CHECKPOINTS, CheckpointError, checkpoint_to_resume, latest_checkpoint,
-                               no_checkpoint_message, restore_checkpoint, save_checkpoint)
-from common.cli import (CONFIG_JSON, CONFIG_VERSION, Stopped, check_flags, check_run_root, check_seeds_and_replay, config_args, flag,
-                        flag_text, ignored_flags, os_error_text, parse_args, read_run_config, require_wandb, resumed_args,
-                        run_command, run_config, write_run_config)
+from common.bank import (
+    Bank,
+    BankError,
+    bank_append,
+    bank_check,
+    bank_create,
+    bank_truncate,
+    code_version,
+    export_bank,
+    load_bank,
+)
+from common.behaviour import (
+    MIN_PHASE_SNAPSHOTS,
+    NOVELTY_THRESHOLD,
+    auto_skill_indices,
+    behaviour_descriptor_names,
+    behaviour_distances,
+    farthest_point_sampling,
+    interval_skill_indices,
+    novelty,
+    pca_2d,
+    segment_phases,
+    standardise,
+)
+from common.checkpoint import (
+    CHECKPOINTS,
+    CheckpointError,
+    checkpoint_to_resume,
+    latest_checkpoint,
+    no_checkpoint_message,
+    restore_checkpoint,
+    save_checkpoint,
+)
+from common.cli import (
+    CONFIG_JSON,
+    CONFIG_VERSION,
+    Stopped,
+    check_flags,
+    check_run_root,
+    check_seeds_and_replay,
+    config_args,
+    flag,
+    flag_text,
+    ignored_flags,
+    os_error_text,
+    parse_args,
+    read_run_config,
+    require_wandb,
+    resumed_args,
+    run_command,
+    run_config,
+    write_run_config,
+)
 from common.evaluate import episode_end, evaluate_bank, evaluate_policies, log_learning_curves, rollout, take_snapshot
-from common.io import (BEHAVIOUR_CSV, BEHAVIOUR_MAP_PNG, FILE_DIGESTS, LEARNING_CURVE_COLUMNS, LEARNING_CURVE_CSV,
-                       TIMELINE_CSV, TIMELINE_PNG, BehaviourTable, atomic_replace, atomic_write_bytes, atomic_write_text,
-                       file_digest_problem, learning_curve_path, read_behaviour_csv, read_learning_curve_csv,
-                       read_timeline_csv, write_behaviour_csv, write_file_digests, write_learning_curve_csv,
-                       write_timeline_csv)
+from common.io import (
+    BEHAVIOUR_CSV,
+    BEHAVIOUR_MAP_PNG,
+    FILE_DIGESTS,
+    LEARNING_CURVE_COLUMNS,
+    LEARNING_CURVE_CSV,
+    TIMELINE_CSV,
+    TIMELINE_PNG,
+    BehaviourTable,
+    atomic_replace,
+    atomic_write_bytes,
+    atomic_write_text,
+    file_digest_problem,
+    learning_curve_path,
+    read_behaviour_csv,
+    read_learning_curve_csv,
+    read_timeline_csv,
+    write_behaviour_csv,
+    write_file_digests,
+    write_learning_curve_csv,
+    write_timeline_csv,
+)
 from common.logs import THIRD_PARTY_LOG, quiet_third_party
 from common import parallel
-from common.plots import (SMOOTHING_SIGMA, aggregate_runs, exponential_smooth, main, parse_run_groups,
-                          plot_behaviour_map, plot_learning_curves, plot_timeline, smoothing_label, timeline_png_size)
-from common.run import (CHECKPOINT_EVERY_S, NOT_COMPUTATION, RUN_FLAGS, RunArgs, cached_per_computation, checkpoint_due, compiled, cpu_expectation,
-                        cpu_iteration_s, duration_text, eval_due, flush_writer, keep_redrawing, new_run_dirs, per_seed,
-                        session, start_wandb, stop_notice, stop_on_signals, summary_writer)
-from common.video import (montage, offscreen_gl_problem, require_offscreen_gl, require_video_writer, rollout_frames,
-                          select_snapshots, write_snapshot_videos, write_video)
+from common.plots import (
+    SMOOTHING_SIGMA,
+    aggregate_runs,
+    exponential_smooth,
+    main,
+    parse_run_groups,
+    plot_behaviour_map,
+    plot_learning_curves,
+    plot_timeline,
+    smoothing_label,
+    timeline_png_size,
+)
+from common.run import (
+    CHECKPOINT_EVERY_S,
+    NOT_COMPUTATION,
+    RUN_FLAGS,
+    RunArgs,
+    cached_per_computation,
+    checkpoint_due,
+    compiled,
+    cpu_expectation,
+    cpu_iteration_s,
+    duration_text,
+    eval_due,
+    flush_writer,
+    keep_redrawing,
+    new_run_dirs,
+    per_seed,
+    session,
+    start_wandb,
+    stop_notice,
+    stop_on_signals,
+    summary_writer,
+)
+from common.video import (
+    montage,
+    offscreen_gl_problem,
+    require_offscreen_gl,
+    require_video_writer,
+    rollout_frames,
+    select_snapshots,
+    write_snapshot_videos,
+    write_video,
+)

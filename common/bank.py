@@ -64,10 +64,15 @@ def code_version(script: str | None = None) -> str:
     script = os.path.abspath(script or __file__)
     here = os.path.dirname(script)
     try:
-        sha = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True,
-                             timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--", os.path.basename(script)],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
+        sha = subprocess.run(
+            ["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", here, "status", "--porcelain", "--", os.path.basename(script)],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
         return sha + ("-dirty" if dirty else "")
     except Exception:
         with open(script, "rb") as f:
@@ -77,32 +82,47 @@ def code_version(script: str | None = None) -> str:
 def _read_manifest(path: str) -> dict:
     mpath = os.path.join(path, _MANIFEST)
     if os.path.isdir(path) and not os.path.exists(mpath) and any(n.startswith("chunk_") for n in os.listdir(path)):
-        raise BankError(f"snapshot bank {path} is damaged ({_MANIFEST} missing, its chunks are there); "
-                        "restore it from an intact copy")
+        raise BankError(
+            f"snapshot bank {path} is damaged ({_MANIFEST} missing, its chunks are there); "
+            "restore it from an intact copy"
+        )
     if not os.path.isdir(path) or not os.path.exists(mpath):
         raise BankError(f"no snapshot bank at {path}: pass the bank folder a selmo_mjx.py run wrote (runs/<run>/bank)")
     try:
         with open(mpath) as f:
             manifest = json.load(f)
     except (OSError, ValueError) as e:
-        raise BankError(f"snapshot bank {path} is damaged ({_MANIFEST} unreadable: {e}); restore it from an intact copy") from None
+        raise BankError(
+            f"snapshot bank {path} is damaged ({_MANIFEST} unreadable: {e}); restore it from an intact copy"
+        ) from None
     if manifest.get("format") != BANK_FORMAT or manifest.get("format_version") != BANK_VERSION:
-        raise BankError(f"{path} is not a version-{BANK_VERSION} {BANK_FORMAT} (got format "
-                        f"{manifest.get('format')!r} v{manifest.get('format_version')!r})")
+        raise BankError(
+            f"{path} is not a version-{BANK_VERSION} {BANK_FORMAT} (got format "
+            f"{manifest.get('format')!r} v{manifest.get('format_version')!r})"
+        )
     return manifest
 
 
-def bank_create(path: str, env: str, obs_bounds, config: dict, version: str | None = None,
-                extra: dict | None = None) -> None:
+def bank_create(
+    path: str, env: str, obs_bounds, config: dict, version: str | None = None, extra: dict | None = None
+) -> None:
     """Start an empty bank at `path` (refuses to overwrite one)."""
     if os.path.exists(os.path.join(path, _MANIFEST)):
         raise BankError(f"a snapshot bank already exists at {path}; pick another path or delete it")
     os.makedirs(path, exist_ok=True)
-    manifest = dict(format=BANK_FORMAT, format_version=BANK_VERSION, env=env,
-                    obs_low=np.asarray(obs_bounds[0], np.float64).tolist(),
-                    obs_high=np.asarray(obs_bounds[1], np.float64).tolist(),
-                    obs_normaliser="fixed env bounds -> [-1, 1], clipped", config=config,
-                    code_version=version or code_version(), created=time.time(), chunks=[], **(extra or {}))
+    manifest = dict(
+        format=BANK_FORMAT,
+        format_version=BANK_VERSION,
+        env=env,
+        obs_low=np.asarray(obs_bounds[0], np.float64).tolist(),
+        obs_high=np.asarray(obs_bounds[1], np.float64).tolist(),
+        obs_normaliser="fixed env bounds -> [-1, 1], clipped",
+        config=config,
+        code_version=version or code_version(),
+        created=time.time(),
+        chunks=[],
+        **(extra or {}),
+    )
     atomic_write_bytes(os.path.join(path, _MANIFEST), json.dumps(manifest).encode())
 
 
@@ -122,8 +142,15 @@ def bank_append(path: str, stacked_params, episodes: Sequence[int], wall_times: 
     data = serialization.msgpack_serialize(jax.tree.map(np.asarray, stacked_params))
     name = f"chunk_{len(manifest['chunks']):06d}_{os.getpid()}_{time.time_ns()}.msgpack"
     atomic_write_bytes(os.path.join(path, name), data)
-    manifest["chunks"].append(dict(file=name, sha256=hashlib.sha256(data).hexdigest(), bytes=len(data),
-                                   episodes=[int(e) for e in episodes], wall_times=[float(w) for w in wall_times]))
+    manifest["chunks"].append(
+        dict(
+            file=name,
+            sha256=hashlib.sha256(data).hexdigest(),
+            bytes=len(data),
+            episodes=[int(e) for e in episodes],
+            wall_times=[float(w) for w in wall_times],
+        )
+    )
     atomic_write_bytes(os.path.join(path, _MANIFEST), json.dumps(manifest).encode())
     return sum(len(c["episodes"]) for c in manifest["chunks"])
 
@@ -142,11 +169,15 @@ def _kept_chunks(path: str, num_snapshots: int) -> tuple[dict, list]:
         total += len(c["episodes"])
     listed = sum(len(c["episodes"]) for c in manifest["chunks"])
     if listed < num_snapshots:
-        raise BankError(f"snapshot bank {path} is damaged ({_MANIFEST} lists {listed} snapshots, the checkpoint "
-                        f"{num_snapshots}); restore the bank from an intact copy")
+        raise BankError(
+            f"snapshot bank {path} is damaged ({_MANIFEST} lists {listed} snapshots, the checkpoint "
+            f"{num_snapshots}); restore the bank from an intact copy"
+        )
     if total != num_snapshots:
-        raise BankError(f"snapshot bank {path} is damaged (no chunk of {_MANIFEST} ends at snapshot {num_snapshots}, "
-                        "where the checkpoint does); restore the bank from an intact copy")
+        raise BankError(
+            f"snapshot bank {path} is damaged (no chunk of {_MANIFEST} ends at snapshot {num_snapshots}, "
+            "where the checkpoint does); restore the bank from an intact copy"
+        )
     for c in kept:
         _chunk_bytes(path, c)
     return manifest, kept
@@ -171,7 +202,9 @@ def bank_truncate(path: str, num_snapshots: int) -> None:
     atomic_write_bytes(os.path.join(path, _MANIFEST), json.dumps(manifest).encode())
     listed = {c["file"] for c in kept}
     for name in os.listdir(path):  # only names this module writes: chunk_*.msgpack and their temporaries
-        ours = (name.startswith("chunk_") and name.endswith(".msgpack")) or name.startswith((".chunk_", f".{_MANIFEST}."))
+        ours = (name.startswith("chunk_") and name.endswith(".msgpack")) or name.startswith(
+            (".chunk_", f".{_MANIFEST}.")
+        )
         if ours and name not in listed:
             os.remove(os.path.join(path, name))
 
@@ -182,11 +215,14 @@ def _chunk_bytes(path: str, c: dict) -> bytes:
         with open(os.path.join(path, c["file"]), "rb") as f:
             data = f.read()
     except OSError:
-        raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} missing); "
-                        "restore it from an intact copy or re-export") from None
+        raise BankError(
+            f"snapshot bank {path} is damaged (chunk {c['file']} missing); restore it from an intact copy or re-export"
+        ) from None
     if len(data) != c["bytes"] or hashlib.sha256(data).hexdigest() != c["sha256"]:
-        raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} fails its checksum); "
-                        "restore it from an intact copy or re-export")
+        raise BankError(
+            f"snapshot bank {path} is damaged (chunk {c['file']} fails its checksum); "
+            "restore it from an intact copy or re-export"
+        )
     return data
 
 
@@ -196,15 +232,19 @@ def load_bank(path: str, expected_env: str | None = None) -> Bank:
 
     manifest = _read_manifest(path)
     if expected_env is not None and manifest["env"] != expected_env:
-        raise BankError(f"snapshot bank {path} holds {manifest['env']!r} policies, not {expected_env!r}: "
-                        f"pass a bank trained on {expected_env}")
+        raise BankError(
+            f"snapshot bank {path} holds {manifest['env']!r} policies, not {expected_env!r}: "
+            f"pass a bank trained on {expected_env}"
+        )
     chunks, structure = [], None
     for c in manifest["chunks"]:
         tree = serialization.msgpack_restore(_chunk_bytes(path, c))
         shapes = jax.tree.map(lambda x: x.shape[1:], tree)
         if structure is None:
             structure = shapes
-        elif jax.tree.structure(shapes) != jax.tree.structure(structure) or jax.tree.leaves(shapes) != jax.tree.leaves(structure):
+        elif jax.tree.structure(shapes) != jax.tree.structure(structure) or jax.tree.leaves(shapes) != jax.tree.leaves(
+            structure
+        ):
             raise BankError(f"snapshot bank {path} is damaged (chunk {c['file']} has other parameter shapes)")
         chunks.append(tree)
     params = None
@@ -213,12 +253,26 @@ def load_bank(path: str, expected_env: str | None = None) -> Bank:
     episodes = np.asarray([e for c in manifest["chunks"] for e in c["episodes"]], np.int64)
     wall = np.asarray([w for c in manifest["chunks"] for w in c["wall_times"]], np.float64)
     meta = {k: v for k, v in manifest.items() if k != "chunks"}
-    return Bank(params, episodes, wall, manifest["env"], np.asarray(manifest["obs_low"], np.float32),
-                np.asarray(manifest["obs_high"], np.float32), manifest["config"], manifest["code_version"], meta)
+    return Bank(
+        params,
+        episodes,
+        wall,
+        manifest["env"],
+        np.asarray(manifest["obs_low"], np.float32),
+        np.asarray(manifest["obs_high"], np.float32),
+        manifest["config"],
+        manifest["code_version"],
+        meta,
+    )
 
 
-def export_bank(src: str, dst: str, stride: int | None = None, episode_range: tuple | None = None,
-                indices: Sequence[int] | None = None) -> Bank:
+def export_bank(
+    src: str,
+    dst: str,
+    stride: int | None = None,
+    episode_range: tuple | None = None,
+    indices: Sequence[int] | None = None,
+) -> Bank:
     """Write a smaller bank at `dst` (one chunk) holding chosen snapshots of `src`.
 
     Selection, applied in this order: `indices` (snapshot positions), `episode_range` = (lo, hi)
@@ -246,8 +300,22 @@ def export_bank(src: str, dst: str, stride: int | None = None, episode_range: tu
         sel = sel[::stride]
     if sel.size == 0:
         raise BankError("export_bank: the selection is empty")
-    extra = {k: v for k, v in bank.meta.items() if k not in ("format", "format_version", "env", "obs_low", "obs_high",
-                                                               "obs_normaliser", "config", "code_version", "created")}
+    extra = {
+        k: v
+        for k, v in bank.meta.items()
+        if k
+        not in (
+            "format",
+            "format_version",
+            "env",
+            "obs_low",
+            "obs_high",
+            "obs_normaliser",
+            "config",
+            "code_version",
+            "created",
+        )
+    }
     extra.update(exported_from=os.path.abspath(src), source_indices=sel.tolist())
     bank_create(dst, bank.env, bank.obs_bounds, bank.config, bank.code_version, extra)
     bank_append(dst, jax.tree.map(lambda x: x[sel], bank.params), bank.episodes[sel], bank.wall_times[sel])

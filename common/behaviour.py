@@ -30,7 +30,6 @@ MIN_PHASE_SNAPSHOTS = 3
 """Default shortest behaviour phase, in snapshots (`segment_phases`)."""
 
 
-
 def behaviour_descriptor_names(feature_names: Sequence[str]) -> list[str]:
     """The columns of `evaluate_policies`' "behaviour": every feature's mean, then every one's std."""
     return [f"{n}_mean" for n in feature_names] + [f"{n}_std" for n in feature_names]
@@ -71,8 +70,9 @@ def novelty(descriptors: np.ndarray) -> np.ndarray:
     return np.where(earlier, d, np.inf).min(axis=1, initial=np.inf)
 
 
-def segment_phases(descriptors: np.ndarray, threshold: float = NOVELTY_THRESHOLD,
-                   min_length: int = MIN_PHASE_SNAPSHOTS) -> np.ndarray:
+def segment_phases(
+    descriptors: np.ndarray, threshold: float = NOVELTY_THRESHOLD, min_length: int = MIN_PHASE_SNAPSHOTS
+) -> np.ndarray:
     """(S,) behaviour phase of each snapshot, 0, 1, ... along training (bank order).
 
     Criterion: snapshot i shows a NEW behaviour iff `novelty`(i) > `threshold`, i.e. it lies
@@ -108,8 +108,10 @@ def farthest_point_sampling(descriptors: np.ndarray, k: int, exclude: Sequence[i
     exclude = np.asarray(exclude, np.int64)
     candidates = len(z) - len(np.unique(exclude))
     if not 0 < k <= candidates:
-        raise ValueError(f"{k} snapshots asked of the {candidates} that can be picked "
-                         f"({len(z)} in the bank, {len(np.unique(exclude))} excluded)")
+        raise ValueError(
+            f"{k} snapshots asked of the {candidates} that can be picked "
+            f"({len(z)} in the bank, {len(np.unique(exclude))} excluded)"
+        )
     d = behaviour_distances(descriptors)
     nearest = d[exclude].min(axis=0) if exclude.size else np.sqrt(np.sum(z * z, axis=1) / dims)
     nearest[exclude] = -np.inf
@@ -138,8 +140,9 @@ def pca_2d(descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return coords, explained
 
 
-def interval_skill_indices(episodes: np.ndarray, interval: tuple[int, int], k: int, seed: int,
-                           allow_partial: bool = False) -> np.ndarray:
+def interval_skill_indices(
+    episodes: np.ndarray, interval: tuple[int, int], k: int, seed: int, allow_partial: bool = False
+) -> np.ndarray:
     """K distinct bank positions with lo <= episode < hi, drawn uniformly (seeded), sorted: the
     skills of rhpo_mjx.py's --phase early, mid and late.
 
@@ -150,13 +153,16 @@ def interval_skill_indices(episodes: np.ndarray, interval: tuple[int, int], k: i
     lo, hi = interval
     last = int(episodes.max()) if episodes.size else -1
     if last < lo or (last < hi - 1 and not allow_partial):
-        raise ValueError(f"snapshot bank too short for the interval [{lo}, {hi}) episodes: its last snapshot is "
-                         f"at episode {last}; train SelMo longer, pick another --phase, or pass "
-                         f"--allow-partial-interval")
+        raise ValueError(
+            f"snapshot bank too short for the interval [{lo}, {hi}) episodes: its last snapshot is "
+            f"at episode {last}; train SelMo longer, pick another --phase, or pass "
+            f"--allow-partial-interval"
+        )
     inside = np.flatnonzero((episodes >= lo) & (episodes < hi))
     if inside.size < k:
-        raise ValueError(f"snapshot bank has {inside.size} snapshots in [{lo}, {hi}) episodes, "
-                         f"--num-skills {k} needs at least {k}")
+        raise ValueError(
+            f"snapshot bank has {inside.size} snapshots in [{lo}, {hi}) episodes, --num-skills {k} needs at least {k}"
+        )
     rng = np.random.default_rng(seed)
     return np.sort(rng.choice(inside, size=k, replace=False))
 

@@ -35,9 +35,11 @@ class CheckpointError(ValueError):
 def _ckpt_manager(run_dir: str, create: bool):
     import orbax.checkpoint as ocp
 
-    return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, CHECKPOINTS)),
-                                 options=ocp.CheckpointManagerOptions(max_to_keep=2, create=create),
-                                 item_handlers={"state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()})
+    return ocp.CheckpointManager(
+        os.path.abspath(os.path.join(run_dir, CHECKPOINTS)),
+        options=ocp.CheckpointManagerOptions(max_to_keep=2, create=create),
+        item_handlers={"state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()},
+    )
 
 
 @jit_at_first_call()
@@ -85,22 +87,30 @@ def save_checkpoint(run_dir: str, step: int, state: Any, meta: dict) -> None:
     os.makedirs(run_dir, exist_ok=True)
     need, free = sum(x.nbytes for x in leaves.values()), shutil.disk_usage(run_dir).free
     if free < need:
-        raise OSError(errno.ENOSPC, f"No space left on device for a checkpoint of {_size_text(need)} "
-                                    f"({_size_text(free)} free)", where)
+        raise OSError(
+            errno.ENOSPC,
+            f"No space left on device for a checkpoint of {_size_text(need)} ({_size_text(free)} free)",
+            where,
+        )
     meta = {**meta, "checksums": [int(c) for c in jax.device_get(_checksums(list(leaves.values())))]}
     log = os.path.join(run_dir, THIRD_PARTY_LOG)
     restore_logs = quiet_third_party(log, errors_too=True)
     try:
         with _ckpt_manager(run_dir, create=True) as mgr:
-            mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(leaves), meta=ocp.args.JsonSave(meta)),
-                     force=True)
+            mgr.save(
+                step,
+                args=ocp.args.Composite(state=ocp.args.StandardSave(leaves), meta=ocp.args.JsonSave(meta)),
+                force=True,
+            )
             mgr.wait_until_finished()
     except Exception as e:  # orbax/tensorstore raise many types
         closed_loop_reports_to(log)
         if "No space left on device" in str(e):
             raise OSError(errno.ENOSPC, "No space left on device", where) from None
-        raise CheckpointError(f"checkpoint {where} could not be written ({type(e).__name__}: "
-                              f"{(str(e).splitlines() or [''])[0][:120]}); details in {log}") from None
+        raise CheckpointError(
+            f"checkpoint {where} could not be written ({type(e).__name__}: "
+            f"{(str(e).splitlines() or [''])[0][:120]}); details in {log}"
+        ) from None
     finally:
         restore_logs()
     write_file_digests(where)
@@ -156,8 +166,11 @@ def restore_checkpoint(run_dir: str, template: Any, script: str, step: int | Non
     where = f"checkpoint {run_dir}/{CHECKPOINTS}/{step}"
     t_leaves, treedef = jax.tree.flatten(template)
     default = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    abstract = {f"{i:05d}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None) or default)
-                for i, x in enumerate(t_leaves) if x.size}
+    abstract = {
+        f"{i:05d}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None) or default)
+        for i, x in enumerate(t_leaves)
+        if x.size
+    }
     log = os.path.join(run_dir, THIRD_PARTY_LOG)
     restore_logs = quiet_third_party(log, errors_too=True)
     try:
@@ -165,40 +178,54 @@ def restore_checkpoint(run_dir: str, template: Any, script: str, step: int | Non
             # Shapes first: orbax reading arrays of other shapes fails only after TensorStore has
             # printed its errors (an unraisable traceback per array).
             stored = mgr.item_metadata(step)["state"]
-            if set(stored) != set(abstract) or any(tuple(stored[k].shape) != a.shape or stored[k].dtype != a.dtype
-                                                   for k, a in abstract.items()):
-                raise CheckpointError(f"{where} does not match this config (the state's shapes differ): resume it "
-                                      "with the flags it was written with")
-            out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
-                                                            meta=ocp.args.JsonRestore()))
+            if set(stored) != set(abstract) or any(
+                tuple(stored[k].shape) != a.shape or stored[k].dtype != a.dtype for k, a in abstract.items()
+            ):
+                raise CheckpointError(
+                    f"{where} does not match this config (the state's shapes differ): resume it "
+                    "with the flags it was written with"
+                )
+            out = mgr.restore(
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore())
+            )
     except CheckpointError:
         raise
     except Exception as e:  # orbax/tensorstore raise many types; all mean the same to a user
         closed_loop_reports_to(log)
         msg = (str(e).splitlines() or [""])[0][:80]
-        raise CheckpointError(f"{where} is damaged or from another config ({type(e).__name__}: {msg}); "
-                              "delete that folder to fall back to the previous one") from None
+        raise CheckpointError(
+            f"{where} is damaged or from another config ({type(e).__name__}: {msg}); "
+            "delete that folder to fall back to the previous one"
+        ) from None
     finally:
         restore_logs()
     stored = [out["state"][k] for k in abstract]
     meta = dict(out["meta"])
     checksums = meta.pop("checksums", None)
     if checksums is None:
-        raise CheckpointError(f"{where} was written by an older version of selmo-mjx (without leaf checksums), which "
-                              "this one does not continue: start a new run")
+        raise CheckpointError(
+            f"{where} was written by an older version of selmo-mjx (without leaf checksums), which "
+            "this one does not continue: start a new run"
+        )
     if [int(c) for c in jax.device_get(_checksums(stored))] != checksums:
         raise _damaged(where, "checksum mismatch")
     # Zero-size leaves: the template's own, or new ones placed like the rest (all committed to a
     # device, so that a jitted function called with the restored state does not compile anew).
-    leaves = [out["state"][f"{i:05d}"] if x.size else x if isinstance(x, jax.Array)
-              else jax.device_put(jnp.zeros(x.shape, x.dtype), getattr(x, "sharding", None) or default)
-              for i, x in enumerate(t_leaves)]
+    leaves = [
+        out["state"][f"{i:05d}"]
+        if x.size
+        else x
+        if isinstance(x, jax.Array)
+        else jax.device_put(jnp.zeros(x.shape, x.dtype), getattr(x, "sharding", None) or default)
+        for i, x in enumerate(t_leaves)
+    ]
     return jax.tree.unflatten(treedef, leaves), meta
-
 
 
 def no_checkpoint_message(run_dir: str, script: str) -> str:
     """The one line for `--resume` of a run directory that holds no complete checkpoint."""
-    return (f"{run_dir} holds no complete checkpoint: the run stopped before it wrote its first one "
-            f"(--checkpoint-every / --checkpoint-every-s), so there is nothing to continue from; run the "
-            f"{script} command again without --resume (it starts a new run directory; {run_dir} can be deleted)")
+    return (
+        f"{run_dir} holds no complete checkpoint: the run stopped before it wrote its first one "
+        f"(--checkpoint-every / --checkpoint-every-s), so there is nothing to continue from; run the "
+        f"{script} command again without --resume (it starts a new run directory; {run_dir} can be deleted)"
+    )

@@ -28,11 +28,15 @@ import tyro
 from common.io import atomic_write_text
 
 
-def check_flags(args: Any, positive: Sequence[str] = (), non_negative: Sequence[str] = (),
-                unit_interval: Sequence[str] = ()) -> None:
+def check_flags(
+    args: Any, positive: Sequence[str] = (), non_negative: Sequence[str] = (), unit_interval: Sequence[str] = ()
+) -> None:
     """A one-line ValueError naming the first flag of `args` outside its range."""
-    for names, ok, what in ((positive, lambda v: v > 0, "be positive"), (non_negative, lambda v: v >= 0, "be >= 0"),
-                            (unit_interval, lambda v: 0 <= v <= 1, "lie in [0, 1]")):
+    for names, ok, what in (
+        (positive, lambda v: v > 0, "be positive"),
+        (non_negative, lambda v: v >= 0, "be >= 0"),
+        (unit_interval, lambda v: 0 <= v <= 1, "lie in [0, 1]"),
+    ):
         for name in names:
             if not ok(getattr(args, name)):
                 raise ValueError(f"--{name.replace('_', '-')} must {what}, got {getattr(args, name)}")
@@ -56,7 +60,9 @@ def ignored_flags(args: Any, fields: Iterable[str], why: str) -> list[str]:
     """One line for each of `fields` that `args` sets away from its default, which the run ignores
     (`why` says why): a flag the user gave that changes nothing must not look as if it did."""
     default = type(args)()
-    return [f"{flag_text(f, getattr(args, f))} is ignored: {why}" for f in fields if getattr(args, f) != getattr(default, f)]
+    return [
+        f"{flag_text(f, getattr(args, f))} is ignored: {why}" for f in fields if getattr(args, f) != getattr(default, f)
+    ]
 
 
 def check_run_root(run_root: str) -> None:
@@ -66,11 +72,14 @@ def check_run_root(run_root: str) -> None:
     while not os.path.exists(path):
         path = os.path.dirname(path)
     if not os.path.isdir(path):
-        raise ValueError(f"--run-root {run_root} cannot hold run directories: {path} is not a folder; "
-                         "pass a folder (one that does not exist yet is made)")
+        raise ValueError(
+            f"--run-root {run_root} cannot hold run directories: {path} is not a folder; "
+            "pass a folder (one that does not exist yet is made)"
+        )
     if not os.access(path, os.W_OK | os.X_OK):
-        raise ValueError(f"--run-root {run_root} cannot hold run directories: {path} is not writable; "
-                         "pass a folder you can write to")
+        raise ValueError(
+            f"--run-root {run_root} cannot hold run directories: {path} is not writable; pass a folder you can write to"
+        )
 
 
 CONFIG_JSON = "config.json"
@@ -128,21 +137,26 @@ def config_args(cls: type, config: Mapping[str, Any], where: str, script: str) -
     config = dict(config)
     written_by, version = config.pop("written_by", None), config.pop("config_version", None)
     if version != CONFIG_VERSION:
-        raise ValueError(f"{where} was written by {'an older' if (version or 0) < CONFIG_VERSION else 'a newer'} "
-                         f"version of selmo-mjx, which this one does not continue: start a new run")
+        raise ValueError(
+            f"{where} was written by {'an older' if (version or 0) < CONFIG_VERSION else 'a newer'} "
+            f"version of selmo-mjx, which this one does not continue: start a new run"
+        )
     if written_by != script:
         raise ValueError(f"{where} was written by {written_by}, not {script}: use {written_by}")
 
     def damaged(problem: str) -> ValueError:
-        return ValueError(f"{where} is damaged: {problem}; correct it (the run logged its flags to TensorBoard as "
-                          "text) or start a new run")
+        return ValueError(
+            f"{where} is damaged: {problem}; correct it (the run logged its flags to TensorBoard as "
+            "text) or start a new run"
+        )
 
     types_of = typing.get_type_hints(cls)
     hints = {f.name: types_of[f.name] for f in dataclasses.fields(cls)}
     unknown = sorted(set(config) - set(hints))
     if unknown:
-        raise damaged(f"it sets {', '.join(unknown[:4])}{' and more' if len(unknown) > 4 else ''}, which {script} "
-                      "does not know")
+        raise damaged(
+            f"it sets {', '.join(unknown[:4])}{' and more' if len(unknown) > 4 else ''}, which {script} does not know"
+        )
     values = {}
     for name, value in config.items():
         try:
@@ -165,11 +179,15 @@ def read_run_config(run_dir: str, cls: type, script: str) -> Any:
         with open(path) as f:
             config = json.load(f)
     except (OSError, ValueError) as e:
-        raise ValueError(f"{path} is damaged ({type(e).__name__}: {e}); restore it from a copy (the run logged its "
-                         "flags to TensorBoard as text) or start a new run") from None
+        raise ValueError(
+            f"{path} is damaged ({type(e).__name__}: {e}); restore it from a copy (the run logged its "
+            "flags to TensorBoard as text) or start a new run"
+        ) from None
     if not isinstance(config, dict):
-        raise ValueError(f"{path} is damaged (a JSON {type(config).__name__}, not the run's flags); restore it from a "
-                         "copy (the run logged its flags to TensorBoard as text) or start a new run")
+        raise ValueError(
+            f"{path} is damaged (a JSON {type(config).__name__}, not the run's flags); restore it from a "
+            "copy (the run logged its flags to TensorBoard as text) or start a new run"
+        )
     return config_args(cls, config, path, script)
 
 
@@ -200,9 +218,11 @@ def parse_args(cls: type, argv: Sequence[str] | None, script: str, resumable: Se
     for f in dataclasses.fields(cls):
         value, old = getattr(given, f.name), getattr(saved, f.name)
         if f.name not in (*resumable, "resume") and value != old:
-            print(f"{script}: {flag_text(f.name, value)} is ignored: {args.resume} continues with its own "
-                  f"{flag_text(f.name, old)} ({flag('resume')} in --help lists the flags a resume may change)",
-                  file=sys.stderr)
+            print(
+                f"{script}: {flag_text(f.name, value)} is ignored: {args.resume} continues with its own "
+                f"{flag_text(f.name, old)} ({flag('resume')} in --help lists the flags a resume may change)",
+                file=sys.stderr,
+            )
             kept[f.name] = old
     return dataclasses.replace(given, **kept)
 
@@ -210,11 +230,15 @@ def parse_args(cls: type, argv: Sequence[str] | None, script: str, resumable: Se
 def check_seeds_and_replay(args: Any) -> None:
     """The checks rhpo_mjx and sacx_mjx share (their Args name these fields alike)."""
     if args.batch_size > args.replay_size or args.num_envs > args.replay_size:
-        raise ValueError(f"--batch-size {args.batch_size} and --num-envs {args.num_envs} must not exceed "
-                         f"--replay-size {args.replay_size}")
+        raise ValueError(
+            f"--batch-size {args.batch_size} and --num-envs {args.num_envs} must not exceed "
+            f"--replay-size {args.replay_size}"
+        )
     if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
-        raise ValueError("--track logs one W&B run per process: use --num-seeds 1 with --track "
-                         "(TensorBoard gets every seed's logs either way)")
+        raise ValueError(
+            "--track logs one W&B run per process: use --num-seeds 1 with --track "
+            "(TensorBoard gets every seed's logs either way)"
+        )
     if args.track:
         require_wandb()
 
@@ -224,9 +248,10 @@ def require_wandb() -> None:
     try:
         import wandb  # noqa: F401
     except ImportError:
-        raise ValueError("--track needs the wandb package: pip install -e \".[track]\" (or leave --track off; "
-                         "TensorBoard logs are written either way)") from None
-
+        raise ValueError(
+            '--track needs the wandb package: pip install -e ".[track]" (or leave --track off; '
+            "TensorBoard logs are written either way)"
+        ) from None
 
 
 class Stopped(Exception):
@@ -236,18 +261,21 @@ class Stopped(Exception):
     def __init__(self, signum: int, iteration: int, resume_command: str):
         import signal
 
-        super().__init__(f"stopped by {signal.Signals(signum).name} at iteration {iteration}, with its checkpoint; "
-                         f"continue with: {resume_command}")
+        super().__init__(
+            f"stopped by {signal.Signals(signum).name} at iteration {iteration}, with its checkpoint; "
+            f"continue with: {resume_command}"
+        )
         self.signum = signum
-
 
 
 def os_error_text(e: OSError) -> str:
     """One line for a failed write or read: what, where, and what to do."""
     where = f" ({e.filename})" if e.filename else ""
     if e.errno == errno.ENOSPC:
-        return (f"{e.strerror}{where}: free space on that disk; a run continues from its last checkpoint with "
-                "--resume RUN (the checkpoints written so far are intact)")
+        return (
+            f"{e.strerror}{where}: free space on that disk; a run continues from its last checkpoint with "
+            "--resume RUN (the checkpoints written so far are intact)"
+        )
     return f"{e.strerror or e}{where}"
 
 

@@ -25,8 +25,16 @@ import numpy as np
 from common._lazy import jax, jit_at_first_call, jnp
 from common.bank import Bank
 from common.behaviour import NOVELTY_THRESHOLD, behaviour_descriptor_names, novelty, segment_phases
-from common.io import (BEHAVIOUR_CSV, BEHAVIOUR_MAP_PNG, LEARNING_CURVE_CSV, TIMELINE_CSV, TIMELINE_PNG,
-                       write_behaviour_csv, write_learning_curve_csv, write_timeline_csv)
+from common.io import (
+    BEHAVIOUR_CSV,
+    BEHAVIOUR_MAP_PNG,
+    LEARNING_CURVE_CSV,
+    TIMELINE_CSV,
+    TIMELINE_PNG,
+    write_behaviour_csv,
+    write_learning_curve_csv,
+    write_timeline_csv,
+)
 from common.plots import plot_behaviour_map, plot_timeline
 
 
@@ -77,8 +85,9 @@ def _evaluate_chunk(env, policy_fn, stacked_params, key, num_rollouts):
     batch = num_snapshots * num_rollouts
     keys = jax.vmap(lambda i: _rollout_key(key, i))(jnp.arange(num_rollouts))
     # Rollout i starts from the same state for every snapshot: reset R envs, tile them S times.
-    state = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_snapshots, *x.shape)).reshape(batch, *x.shape[1:]),
-                         jax.vmap(env.reset)(keys))
+    state = jax.tree.map(
+        lambda x: jnp.broadcast_to(x, (num_snapshots, *x.shape)).reshape(batch, *x.shape[1:]), jax.vmap(env.reset)(keys)
+    )
     act = jax.vmap(jax.vmap(policy_fn, in_axes=(None, 0)))  # snapshot s acts on its own R observations
     features = jax.vmap(_behaviour_features_fn(env))
     features0 = features(state)
@@ -96,8 +105,14 @@ def _evaluate_chunk(env, policy_fn, stacked_params, key, num_rollouts):
         return (state, alive, returns, length, f_sum, f_sq), None
 
     zeros_f = jnp.zeros_like(features0)
-    init = (state, ~(state.done > 0), jnp.zeros((batch, len(env.task_names)), jnp.float32), jnp.zeros(batch, jnp.int32),
-            zeros_f, zeros_f)
+    init = (
+        state,
+        ~(state.done > 0),
+        jnp.zeros((batch, len(env.task_names)), jnp.float32),
+        jnp.zeros(batch, jnp.int32),
+        zeros_f,
+        zeros_f,
+    )
     _, _, returns, length, f_sum, f_sq = jax.lax.scan(body, init, None, length=env.episode_length)[0]
     per_rollout = lambda x: x.reshape(num_snapshots, num_rollouts, *x.shape[1:])  # noqa: E731
     return tuple(per_rollout(x) for x in (returns, length, features0, f_sum, f_sq))
@@ -173,7 +188,9 @@ def evaluate_policies(
             def chunk_of(x, start=start, stop=stop, pad=pad):
                 part = x[start:stop]
                 if pad:
-                    part = jnp.concatenate([jnp.asarray(part), jnp.repeat(jnp.asarray(x[stop - 1 : stop]), pad, axis=0)])
+                    part = jnp.concatenate(
+                        [jnp.asarray(part), jnp.repeat(jnp.asarray(x[stop - 1 : stop]), pad, axis=0)]
+                    )
                 return part
 
             out = _evaluate_chunk(env, policy_fn, jax.tree.map(chunk_of, stacked_params), key, num_rollouts)
@@ -235,16 +252,28 @@ def episode_end(done: np.ndarray) -> int:
     return int(hits[0]) + 1 if hits.size else len(done) - 1
 
 
-
-def log_learning_curves(run_dirs: Sequence[str], writers: Sequence[Any], rows: list[list[dict]],
-                        results: Mapping[str, np.ndarray], task: str, tasks: Sequence[str], env_steps: int,
-                        episodes: Sequence[int], wall_time: float) -> None:
+def log_learning_curves(
+    run_dirs: Sequence[str],
+    writers: Sequence[Any],
+    rows: list[list[dict]],
+    results: Mapping[str, np.ndarray],
+    task: str,
+    tasks: Sequence[str],
+    env_steps: int,
+    episodes: Sequence[int],
+    wall_time: float,
+) -> None:
     """One evaluation of several seeds' policies (`evaluate_policies` results, seed i at index i):
     each seed's learning-curve row (appended to rows[i], rewritten to its run's LEARNING_CURVE_CSV)
     and its TensorBoard scalars eval/{t}_return_mean for each of `tasks` and eval/{task}_return_std."""
     for i, (run_dir, w) in enumerate(zip(run_dirs, writers)):
-        row = dict(env_steps=env_steps, episodes=episodes[i], eval_return_mean=float(results[f"{task}_mean"][i]),
-                   eval_return_std=float(results[f"{task}_std"][i]), wall_time=round(wall_time, 3))
+        row = dict(
+            env_steps=env_steps,
+            episodes=episodes[i],
+            eval_return_mean=float(results[f"{task}_mean"][i]),
+            eval_return_std=float(results[f"{task}_std"][i]),
+            wall_time=round(wall_time, 3),
+        )
         rows[i].append(row)
         write_learning_curve_csv(os.path.join(run_dir, LEARNING_CURVE_CSV), rows[i])
         for t in tasks:
@@ -252,28 +281,46 @@ def log_learning_curves(run_dirs: Sequence[str], writers: Sequence[Any], rows: l
         w.add_scalar(f"eval/{task}_return_std", row["eval_return_std"], env_steps)
 
 
-
-def evaluate_bank(run_dir: str, env, bank: Bank, policy_fn: Callable, key: jax.Array, num_rollouts: int,
-                  snapshot_chunk: int = 0, title: str = "", novelty_threshold: float = NOVELTY_THRESHOLD
-                  ) -> dict[str, np.ndarray]:
+def evaluate_bank(
+    run_dir: str,
+    env,
+    bank: Bank,
+    policy_fn: Callable,
+    key: jax.Array,
+    num_rollouts: int,
+    snapshot_chunk: int = 0,
+    title: str = "",
+    novelty_threshold: float = NOVELTY_THRESHOLD,
+) -> dict[str, np.ndarray]:
     """Every snapshot of `bank` on every task of `env` (`evaluate_policies`), written to the run's
     emergence timeline, `run_dir`/TIMELINE_CSV and TIMELINE_PNG, and from the same rollouts its
     behaviour map: BEHAVIOUR_CSV (descriptors, `novelty`, `segment_phases` at `novelty_threshold`)
     and BEHAVIOUR_MAP_PNG; the phases are shaded on the timeline. Returns the results."""
     t0 = time.time()
-    results = evaluate_policies(env, policy_fn, bank.params, key, num_rollouts=num_rollouts,
-                                snapshot_chunk=snapshot_chunk or None)
+    results = evaluate_policies(
+        env, policy_fn, bank.params, key, num_rollouts=num_rollouts, snapshot_chunk=snapshot_chunk or None
+    )
     descriptors = results["behaviour"]
     phases = segment_phases(descriptors, novelty_threshold)
     write_timeline_csv(os.path.join(run_dir, TIMELINE_CSV), bank.episodes, results)
-    write_behaviour_csv(os.path.join(run_dir, BEHAVIOUR_CSV), bank.episodes, descriptors,
-                        behaviour_descriptor_names(env.behaviour_feature_names), phases, novelty(descriptors))
+    write_behaviour_csv(
+        os.path.join(run_dir, BEHAVIOUR_CSV),
+        bank.episodes,
+        descriptors,
+        behaviour_descriptor_names(env.behaviour_feature_names),
+        phases,
+        novelty(descriptors),
+    )
     caption = f"{title}: {len(bank)} snapshots x {num_rollouts} rollouts"
-    plot_timeline(os.path.join(run_dir, TIMELINE_PNG), bank.episodes, results, tasks=env.task_names, title=caption,
-                  phases=phases)
-    plot_behaviour_map(os.path.join(run_dir, BEHAVIOUR_MAP_PNG), bank.episodes, descriptors, results, env.task_names,
-                       title=caption)
-    print(f"evaluated {len(bank)} snapshots x {num_rollouts} rollouts in {time.time() - t0:.1f} s: "
-          f"{os.path.join(run_dir, TIMELINE_CSV)}, {TIMELINE_PNG}, {BEHAVIOUR_CSV} ({phases[-1] + 1} behaviour "
-          f"phases at novelty > {novelty_threshold:g}), {BEHAVIOUR_MAP_PNG}")
+    plot_timeline(
+        os.path.join(run_dir, TIMELINE_PNG), bank.episodes, results, tasks=env.task_names, title=caption, phases=phases
+    )
+    plot_behaviour_map(
+        os.path.join(run_dir, BEHAVIOUR_MAP_PNG), bank.episodes, descriptors, results, env.task_names, title=caption
+    )
+    print(
+        f"evaluated {len(bank)} snapshots x {num_rollouts} rollouts in {time.time() - t0:.1f} s: "
+        f"{os.path.join(run_dir, TIMELINE_CSV)}, {TIMELINE_PNG}, {BEHAVIOUR_CSV} ({phases[-1] + 1} behaviour "
+        f"phases at novelty > {novelty_threshold:g}), {BEHAVIOUR_MAP_PNG}"
+    )
     return results

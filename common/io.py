@@ -149,7 +149,6 @@ def csv_value(v) -> str:
     return str(int(v)) if v.is_integer() and abs(v) < 2**53 else repr(v)
 
 
-
 def read_csv_columns(path: str | os.PathLike) -> dict[str, np.ndarray]:
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
@@ -160,7 +159,6 @@ def read_csv_columns(path: str | os.PathLike) -> dict[str, np.ndarray]:
         raise ValueError(f"{path}: rows do not match the header's {len(header)} columns")
     data = np.asarray(body, dtype=np.float64).reshape(len(body), len(header))
     return {name: data[:, i] for i, name in enumerate(header)}
-
 
 
 def write_timeline_csv(path: str | os.PathLike, episodes: Sequence[int], results: Mapping[str, np.ndarray]) -> None:
@@ -177,14 +175,12 @@ def write_timeline_csv(path: str | os.PathLike, episodes: Sequence[int], results
     atomic_write_text(path, csv_text(["episodes", *names], [episodes, *(np.asarray(results[k]) for k in names)]))
 
 
-
 def read_timeline_csv(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """(episodes, results) from a `write_timeline_csv` file."""
     columns = read_csv_columns(path)
     if "episodes" not in columns:
         raise ValueError(f"{path}: no 'episodes' column; is it a timeline CSV?")
     return columns.pop("episodes"), columns
-
 
 
 class BehaviourTable(NamedTuple):
@@ -197,17 +193,28 @@ class BehaviourTable(NamedTuple):
     names: list[str]  # [D]
 
 
-
-def write_behaviour_csv(path: str | os.PathLike, episodes: Sequence[int], descriptors: np.ndarray,
-                        names: Sequence[str], phases: Sequence[int], novelty_values: Sequence[float]) -> None:
+def write_behaviour_csv(
+    path: str | os.PathLike,
+    episodes: Sequence[int],
+    descriptors: np.ndarray,
+    names: Sequence[str],
+    phases: Sequence[int],
+    novelty_values: Sequence[float],
+) -> None:
     """One row per snapshot: episodes, phase, novelty, then the descriptor columns `names`. Atomic."""
     descriptors = np.asarray(descriptors)
     if descriptors.shape != (len(episodes), len(names)) or not len(phases) == len(novelty_values) == len(episodes):
-        raise ValueError(f"a behaviour table of {len(episodes)} snapshots x {len(names)} names got descriptors "
-                         f"{descriptors.shape}, {len(phases)} phases and {len(novelty_values)} novelties")
-    atomic_write_text(path, csv_text(["episodes", "phase", "novelty", *names],
-                                      [np.asarray(episodes), np.asarray(phases), np.asarray(novelty_values, np.float64),
-                                       *descriptors.T]))
+        raise ValueError(
+            f"a behaviour table of {len(episodes)} snapshots x {len(names)} names got descriptors "
+            f"{descriptors.shape}, {len(phases)} phases and {len(novelty_values)} novelties"
+        )
+    atomic_write_text(
+        path,
+        csv_text(
+            ["episodes", "phase", "novelty", *names],
+            [np.asarray(episodes), np.asarray(phases), np.asarray(novelty_values, np.float64), *descriptors.T],
+        ),
+    )
 
 
 def read_behaviour_csv(path: str | os.PathLike) -> BehaviourTable:
@@ -217,9 +224,13 @@ def read_behaviour_csv(path: str | os.PathLike) -> BehaviourTable:
         raise ValueError(f"{path}: not a behaviour table (its first columns must be episodes, phase, novelty)")
     names = list(columns)[3:]
     rows = len(columns["episodes"])
-    return BehaviourTable(columns["episodes"].astype(np.int64), columns["phase"].astype(np.int64), columns["novelty"],
-                          np.stack([columns[n] for n in names], axis=1) if names else np.zeros((rows, 0)), names)
-
+    return BehaviourTable(
+        columns["episodes"].astype(np.int64),
+        columns["phase"].astype(np.int64),
+        columns["novelty"],
+        np.stack([columns[n] for n in names], axis=1) if names else np.zeros((rows, 0)),
+        names,
+    )
 
 
 def write_learning_curve_csv(path: str | os.PathLike, rows: Iterable[Mapping[str, float] | Sequence[float]]) -> None:
@@ -242,7 +253,6 @@ def write_learning_curve_csv(path: str | os.PathLike, rows: Iterable[Mapping[str
         for col, v in zip(columns, values):
             col.append(v)
     atomic_write_text(path, csv_text(LEARNING_CURVE_COLUMNS, [np.asarray(c) for c in columns]))
-
 
 
 def learning_curve_path(run: str | os.PathLike) -> Path:

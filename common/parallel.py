@@ -49,10 +49,14 @@ def devices(count: int) -> Devices:
     if count == 1:
         return Devices()
     return Devices(
-        count=count, index=lambda: jax.lax.axis_index(AXIS),
+        count=count,
+        index=lambda: jax.lax.axis_index(AXIS),
         own_key=lambda key: jax.random.fold_in(key, jax.lax.axis_index(AXIS)),
-        mean=lambda tree: jax.lax.pmean(tree, AXIS), sum=lambda tree: jax.lax.psum(tree, AXIS),
-        max=lambda x: jax.lax.pmax(x, AXIS), all=lambda ok: jax.lax.pmin(ok.astype(jnp.int32), AXIS) > 0)
+        mean=lambda tree: jax.lax.pmean(tree, AXIS),
+        sum=lambda tree: jax.lax.psum(tree, AXIS),
+        max=lambda x: jax.lax.pmax(x, AXIS),
+        all=lambda ok: jax.lax.pmin(ok.astype(jnp.int32), AXIS) > 0,
+    )
 
 
 class Layer(NamedTuple):
@@ -66,8 +70,9 @@ def data_parallel(init: Callable, iteration: Callable, sharded_fields: Sequence[
     """The per-device `init` and `iteration` (built with `devices(count)`) on `count` devices."""
     if count == 1:
         one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-        return Layer(jax.jit(init), jax.jit(iteration, donate_argnums=0), one,
-                     lambda fn, out_specs=None, **kw: jax.jit(fn, **kw))
+        return Layer(
+            jax.jit(init), jax.jit(iteration, donate_argnums=0), one, lambda fn, out_specs=None, **kw: jax.jit(fn, **kw)
+        )
     P = jax.sharding.PartitionSpec
     mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:count]), (AXIS,))
     local = jax.eval_shape(init, jax.random.PRNGKey(0))  # one device's state
@@ -84,6 +89,7 @@ def data_parallel(init: Callable, iteration: Callable, sharded_fields: Sequence[
 
     def distribute(fn, out_specs, **jit_kw):
         """Jitted global version of a per-device fn(state, *replicated args) -> (state, out)."""
+
         def local_fn(state, *a):
             state, out = fn(per_device_scalars(state, lambda x: x[0]), *a)
             return per_device_scalars(state, lambda x: x[None]), out
@@ -91,13 +97,15 @@ def data_parallel(init: Callable, iteration: Callable, sharded_fields: Sequence[
         def run(state, *a):
             # check_vma=False: MJX's solver is not written for shard_map's replication types; the
             # replicated outputs are replicated by construction (pmean-ed gradients, shared key).
-            return jax.shard_map(local_fn, mesh=mesh, in_specs=(specs,) + (P(),) * len(a),
-                                 out_specs=(specs, out_specs), check_vma=False)(state, *a)
+            return jax.shard_map(
+                local_fn, mesh=mesh, in_specs=(specs,) + (P(),) * len(a), out_specs=(specs, out_specs), check_vma=False
+            )(state, *a)
 
         # Explicit output shardings: left to jit, zero-size leaves (unused mjx.Data fields) come
         # back replicated and no longer match the compiled iteration's input shardings.
         out = jax.tree.map(lambda p: jax.sharding.NamedSharding(mesh, p), out_specs, is_leaf=lambda x: isinstance(x, P))
         return jax.jit(run, out_shardings=(sharding, out), **jit_kw)
 
-    return Layer(jax.jit(global_init, out_shardings=sharding), distribute(iteration, P(), donate_argnums=0),
-                 sharding, distribute)
+    return Layer(
+        jax.jit(global_init, out_shardings=sharding), distribute(iteration, P(), donate_argnums=0), sharding, distribute
+    )

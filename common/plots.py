@@ -27,8 +27,17 @@ import numpy as np
 import tyro
 
 from common.behaviour import pca_2d
-from common.io import (BEHAVIOUR_CSV, TIMELINE_CSV, TIMELINE_PNG, atomic_write_bytes, atomic_write_text, csv_value,
-                       read_behaviour_csv, read_learning_curve_csv, read_timeline_csv)
+from common.io import (
+    BEHAVIOUR_CSV,
+    TIMELINE_CSV,
+    TIMELINE_PNG,
+    atomic_write_bytes,
+    atomic_write_text,
+    csv_value,
+    read_behaviour_csv,
+    read_learning_curve_csv,
+    read_timeline_csv,
+)
 
 SMOOTHING_SIGMA = 1.5
 """Default smoothing scale (index units) of every plot, the paper's sigma."""
@@ -39,7 +48,6 @@ TIMELINE_PANEL_INCHES = (4.0, 3.2)
 TIMELINE_MAX_COLS = 3
 LEARNING_CURVE_INCHES = (7.0, 4.5)
 """Fixed size of the learning-curve figure: 700 x 450 pixels at PLOT_DPI."""
-
 
 
 def exponential_smooth(values: Sequence[float] | np.ndarray, sigma: float = SMOOTHING_SIGMA) -> np.ndarray:
@@ -86,10 +94,8 @@ def smoothing_label(sigma: float, unit: str = "points") -> str:
     return f"smoothed with a two-sided exponential kernel exp(-|i-j|/σ), σ = {sigma:g} {unit}"
 
 
-
 def _timeline_tasks(results: Mapping[str, Any]) -> list[str]:
     return [k[: -len("_mean")] for k in results if k.endswith("_mean") and k != "length_mean"]
-
 
 
 def timeline_png_size(num_tasks: int) -> tuple[int, int]:
@@ -155,16 +161,26 @@ def plot_timeline(
         smooth_mean, smooth_std = exponential_smooth(mean, sigma), exponential_smooth(std, sigma)
         ax.plot(episodes, mean, color="C0", alpha=0.25, linewidth=0.8, label="mean (raw)")
         ax.plot(episodes, smooth_mean, color="C0", linewidth=1.8, label="mean (smoothed)")
-        ax.fill_between(episodes, smooth_mean - smooth_std, smooth_mean + smooth_std, color="C0", alpha=0.2, label="± std")
+        ax.fill_between(
+            episodes, smooth_mean - smooth_std, smooth_mean + smooth_std, color="C0", alpha=0.2, label="± std"
+        )
         for b, (lo, hi, phase) in enumerate(bands):
             ax.axvspan(lo, hi, color="0.5", alpha=0.08 if b % 2 == 0 else 0.2, linewidth=0, zorder=0)
-            ax.text((lo + hi) / 2, 0.98, str(phase), transform=ax.get_xaxis_transform(), ha="center", va="top",
-                    fontsize="x-small", color="0.35")
+            ax.text(
+                (lo + hi) / 2,
+                0.98,
+                str(phase),
+                transform=ax.get_xaxis_transform(),
+                ha="center",
+                va="top",
+                fontsize="x-small",
+                color="0.35",
+            )
         ax.set_title(task)
         ax.set_xlabel("training episodes")
         ax.set_ylabel("episode return")
         ax.grid(alpha=0.3)
-    for ax in list(axes.flat)[len(tasks):]:
+    for ax in list(axes.flat)[len(tasks) :]:
         ax.set_visible(False)
     axes.flat[0].legend(loc="best", fontsize="small")
     rollouts = f"{num_rollouts} rollouts" if num_rollouts else "rollouts"
@@ -177,14 +193,18 @@ def plot_timeline(
     _save_png(fig, path)
 
 
-
 BEHAVIOUR_MAP_INCHES = (6.0, 5.0)
 """Fixed size of the behaviour map: 600 x 500 pixels at PLOT_DPI."""
 
 
-def plot_behaviour_map(path: str | os.PathLike, episodes: Sequence[int], descriptors: np.ndarray,
-                       results: Mapping[str, np.ndarray] | None = None, tasks: Sequence[str] = (),
-                       title: str = "") -> None:
+def plot_behaviour_map(
+    path: str | os.PathLike,
+    episodes: Sequence[int],
+    descriptors: np.ndarray,
+    results: Mapping[str, np.ndarray] | None = None,
+    tasks: Sequence[str] = (),
+    title: str = "",
+) -> None:
     """PNG of every snapshot's behaviour descriptor on the first two principal axes (`pca_2d`),
     coloured by training episode and joined in training order, with a star on the snapshot of the
     highest `{task}_mean` of `results` for each of `tasks`. `BEHAVIOUR_MAP_INCHES` x PLOT_DPI. Atomic."""
@@ -197,17 +217,27 @@ def plot_behaviour_map(path: str | os.PathLike, episodes: Sequence[int], descrip
     fig.colorbar(points, ax=ax, label="training episodes")
     for n, task in enumerate(tasks):  # each star smaller than the last: stars on one snapshot nest
         i = int(np.nanargmax(results[f"{task}_mean"]))
-        ax.scatter(coords[i, 0], coords[i, 1], marker="*", s=320 * 0.7**n, color=f"C{(n + 1) % 10}", edgecolor="black",
-                   zorder=3 + n, label=f"best {task}: episode {int(episodes[i])}")
+        ax.scatter(
+            coords[i, 0],
+            coords[i, 1],
+            marker="*",
+            s=320 * 0.7**n,
+            color=f"C{(n + 1) % 10}",
+            edgecolor="black",
+            zorder=3 + n,
+            label=f"best {task}: episode {int(episodes[i])}",
+        )
     if tasks:
         ax.legend(loc="best", fontsize="small")
     ax.set_xlabel(f"PC 1 ({100 * explained[0]:.0f}% of the variance)")
     ax.set_ylabel(f"PC 2 ({100 * explained[1]:.0f}% of the variance)")
     ax.grid(alpha=0.3)
-    ax.set_title((title + "\n" if title else "") + f"behaviour descriptors of {len(episodes)} snapshots "
-                 "(z-scored, PCA); the line joins them in training order", fontsize="small")
+    ax.set_title(
+        (title + "\n" if title else "") + f"behaviour descriptors of {len(episodes)} snapshots "
+        "(z-scored, PCA); the line joins them in training order",
+        fontsize="small",
+    )
     _save_png(fig, path)
-
 
 
 def aggregate_runs(
@@ -290,7 +320,9 @@ def plot_learning_curves(
     ax.set_ylabel("evaluation return")
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize="small")
-    ax.set_title((title + "\n" if title else "") + f"mean ± std; {smoothing_label(sigma, 'evaluation points')}", fontsize="small")
+    ax.set_title(
+        (title + "\n" if title else "") + f"mean ± std; {smoothing_label(sigma, 'evaluation points')}", fontsize="small"
+    )
     _save_png(fig, path)
 
     if table_path is not None:
@@ -366,6 +398,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         behaviour = src.with_name(BEHAVIOUR_CSV)
         table = read_behaviour_csv(behaviour) if behaviour.exists() else None
         phases = table.phases if table is not None and np.array_equal(table.episodes, episodes) else None
-        plot_timeline(out, episodes, results, tasks=list(args.tasks) or None, title=args.title, sigma=args.sigma,
-                      phases=phases)
+        plot_timeline(
+            out, episodes, results, tasks=list(args.tasks) or None, title=args.title, sigma=args.sigma, phases=phases
+        )
         print(f"wrote {out}")

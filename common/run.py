@@ -136,8 +136,10 @@ def compiled_count(jitted: Any) -> int:
 def checkpoint_due(iteration: int, every_iterations: int, seconds_since_last: float, every_seconds: float) -> bool:
     """Whether to checkpoint after `iteration`: every `every_iterations` iterations, and also once
     `every_seconds` of wall time have passed since the last checkpoint (0 turns either off)."""
-    return bool((every_iterations and iteration % every_iterations == 0)
-                or (every_seconds and seconds_since_last >= every_seconds))
+    return bool(
+        (every_iterations and iteration % every_iterations == 0)
+        or (every_seconds and seconds_since_last >= every_seconds)
+    )
 
 
 def eval_due(env_steps: int, steps_per_iteration: int, every: int, iteration: int, last: int) -> bool:
@@ -152,7 +154,8 @@ class Run:
     def __init__(self, args: Any, run_dirs: Sequence[str], script: str, progress: bool, cleanup):
         self.args, self.run_dirs, self.progress, self._cleanup = args, list(run_dirs), progress, cleanup
         self.resume_command = f"python {script} --resume {run_dirs[0]}" + (
-            f" (and each of {', '.join(run_dirs[1:])})" if len(run_dirs) > 1 else "")
+            f" (and each of {', '.join(run_dirs[1:])})" if len(run_dirs) > 1 else ""
+        )
         self.writers: list = []
         self.started = False  # set before the first iteration: what a stop signal's notice says
         self.iteration_s: float | None = None  # what an iteration takes here (the notice says it)
@@ -190,8 +193,9 @@ class Run:
 
     def checkpoint_due(self, iteration: int) -> bool:
         """--checkpoint-every and --checkpoint-every-s (since the last checkpoint or the start)."""
-        return checkpoint_due(iteration, self.args.checkpoint_every, time.time() - self._last_checkpoint,
-                              self.args.checkpoint_every_s)
+        return checkpoint_due(
+            iteration, self.args.checkpoint_every, time.time() - self._last_checkpoint, self.args.checkpoint_every_s
+        )
 
     def checkpoint(self, step: int, states_and_metas: Iterable[tuple[Any, dict]]) -> None:
         """Checkpoint `step` of each run directory (its (state, meta), in order; a generator keeps one
@@ -235,8 +239,16 @@ def start_wandb(args: Any, run_dir: str, config: dict) -> Callable[[], None]:
     import wandb
 
     name = os.path.basename(os.path.normpath(run_dir))
-    wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=config,
-               name=name, id=name, resume="allow", save_code=True)
+    wandb.init(
+        project=args.wandb_project_name,
+        entity=args.wandb_entity,
+        sync_tensorboard=True,
+        config=config,
+        name=name,
+        id=name,
+        resume="allow",
+        save_code=True,
+    )
     return wandb.finish
 
 
@@ -341,7 +353,6 @@ def stop_on_signals(notice: Callable[[str], str]) -> tuple[Callable[[], int], Ca
     return (lambda: received[0] if received else 0), undo
 
 
-
 # What an iteration costs on a 2-core CPU (jaxlib 0.10.2); measured: BENCHMARKS.md, On a CPU. An
 # update of 64 trajectories x 50 steps costs a fixed part per robot plus a part that grows with the
 # capacity of the replay it samples (the default 50,000 costs three times the quick look's 4,096).
@@ -351,8 +362,9 @@ CPU_UPDATE_S_PER_SLOT = 0.114e-4  # per replay slot of one trajectory
 CPU_MEASURED_CORES = 2
 
 
-def cpu_iteration_s(env_name: str, num_envs: int, traj_len: int, batch_size: int,
-                    updates: Sequence[tuple[int, int]]) -> float:
+def cpu_iteration_s(
+    env_name: str, num_envs: int, traj_len: int, batch_size: int, updates: Sequence[tuple[int, int]]
+) -> float:
     """Seconds per iteration on 2 CPU cores: env steps at the env's rate, plus each (count, replay
     capacity) of `updates` at its update cost, the fixed part scaled by B x T."""
     env_s = num_envs * traj_len / CPU_ENV_STEPS_PER_S.get(env_name, CPU_ENV_STEPS_PER_S["op3"])
@@ -369,14 +381,17 @@ def duration_text(s: float) -> str:
     return f"{s / 3600:.1f} h" if s < 172800 else f"{s / 86400:.1f} days"
 
 
-def cpu_expectation(command: str, iterations: int, quick_flags: dict, warning: str, iteration_s: float,
-                    quick_iteration_s: float) -> str:
+def cpu_expectation(
+    command: str, iterations: int, quick_flags: dict, warning: str, iteration_s: float, quick_iteration_s: float
+) -> str:
     """Two lines for a run about to compile on a CPU: an iteration's time (`iteration_s`) and the
     run's (`iterations` of them, once episodes are full length), then `python COMMAND QUICK_FLAGS`,
     a run small enough to watch. `warning` is appended to the first line."""
     flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in quick_flags.items())
-    return (f"CPU ({os.cpu_count()} cores): an iteration of this size takes about {duration_text(iteration_s)} on "
-            f"{CPU_MEASURED_CORES} cores (measured at the default and the quick-look size, scaled), the episode count moves when one "
-            f"ends, and this run needs up to {iterations} iterations ({duration_text(iterations * iteration_s)}) once "
-            f"episodes are full length{warning}.\n"
-            f"For a quick look on a CPU: python {command} {flags} (about {duration_text(quick_iteration_s)} per iteration)")
+    return (
+        f"CPU ({os.cpu_count()} cores): an iteration of this size takes about {duration_text(iteration_s)} on "
+        f"{CPU_MEASURED_CORES} cores (measured at the default and the quick-look size, scaled), the episode count moves when one "
+        f"ends, and this run needs up to {iterations} iterations ({duration_text(iterations * iteration_s)}) once "
+        f"episodes are full length{warning}.\n"
+        f"For a quick look on a CPU: python {command} {flags} (about {duration_text(quick_iteration_s)} per iteration)"
+    )

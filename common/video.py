@@ -45,8 +45,10 @@ def offscreen_gl_problem(backend: str | None = None) -> str | None:
     half-built context's destructor, and a broken driver cannot take this process down with it.
     """
     backend = (backend or os.environ.get("MUJOCO_GL") or "glfw").lower()
-    code = ("import os, sys\ntry:\n    import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()\n"
-            "except Exception as e:\n    print(f'{type(e).__name__}: {e}', flush=True); os._exit(1)")
+    code = (
+        "import os, sys\ntry:\n    import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()\n"
+        "except Exception as e:\n    print(f'{type(e).__name__}: {e}', flush=True); os._exit(1)"
+    )
     env = {**os.environ, "MUJOCO_GL": backend}
     try:
         r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
@@ -56,8 +58,11 @@ def offscreen_gl_problem(backend: str | None = None) -> str | None:
         return None
     lines = [] if r is None else [ln.strip() for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
     # "NullFunctionError: Attempt to call an undefined function OSMesaCreateContextExt: the library ..."
-    why = ": ".join(lines[0].split(": ")[:2])[:160] if lines else (
-        "timed out after 120 s" if r is None else f"exit status {r.returncode}")
+    why = (
+        ": ".join(lines[0].split(": ")[:2])[:160]
+        if lines
+        else ("timed out after 120 s" if r is None else f"exit status {r.returncode}")
+    )
     needs = _GL_NEEDS.get(backend, f"a GL library for MUJOCO_GL={backend}")
     return f"offscreen rendering is unavailable: MUJOCO_GL={backend} needs {needs} ({why})"
 
@@ -67,7 +72,6 @@ def require_offscreen_gl() -> None:
     problem = offscreen_gl_problem()
     if problem:
         raise ValueError(f"--capture-video: {problem}")
-
 
 
 def _default_camera(env) -> str | int:
@@ -134,8 +138,14 @@ def write_video(path: str | os.PathLike, frames: Sequence[np.ndarray], fps: floa
             imageio.mimwrite(tmp, frames, format="GIF", duration=1000.0 / fps, loop=0)
         else:
             writer = imageio.get_writer(
-                tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", pixelformat="yuv420p",
-                macro_block_size=1, ffmpeg_log_level="error",
+                tmp,
+                format="FFMPEG",
+                mode="I",
+                fps=fps,
+                codec="libx264",
+                pixelformat="yuv420p",
+                macro_block_size=1,
+                ffmpeg_log_level="error",
             )
             try:
                 for f in frames:
@@ -149,8 +159,10 @@ def require_video_writer() -> None:
     try:
         import imageio_ffmpeg  # noqa: F401  (imageio's FFMPEG plugin)
     except ImportError:
-        raise ValueError("--capture-video needs the imageio-ffmpeg package: pip install imageio-ffmpeg "
-                         "(a dependency in pyproject.toml), or leave --capture-video off") from None
+        raise ValueError(
+            "--capture-video needs the imageio-ffmpeg package: pip install imageio-ffmpeg "
+            "(a dependency in pyproject.toml), or leave --capture-video off"
+        ) from None
 
 
 def montage(
@@ -228,9 +240,15 @@ def select_snapshots(
     return unique
 
 
-
-def write_snapshot_videos(run_dir: str, env, bank: Bank, results: Mapping[str, np.ndarray] | None, policy_fn: Callable,
-                          at_episodes: Sequence[int] = (), best_on: Sequence[str] = ()) -> list[str]:
+def write_snapshot_videos(
+    run_dir: str,
+    env,
+    bank: Bank,
+    results: Mapping[str, np.ndarray] | None,
+    policy_fn: Callable,
+    at_episodes: Sequence[int] = (),
+    best_on: Sequence[str] = (),
+) -> list[str]:
     """mp4 of each chosen snapshot (`select_snapshots`; policy mean, one episode) and a labelled
     side-by-side montage, in `run_dir`/videos. Nothing chosen: the first, middle and last snapshot."""
     chosen = select_snapshots(bank.episodes, results, at_episodes, best_on)

@@ -41,9 +41,7 @@ def replace_config(config: Any, overrides: dict[str, Any]) -> Any:
     fields = {f.name for f in dataclasses.fields(config)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
-        raise ValueError(
-            f"unknown override(s) {unknown} for {type(config).__name__}; valid fields: {sorted(fields)}"
-        )
+        raise ValueError(f"unknown override(s) {unknown} for {type(config).__name__}; valid fields: {sorted(fields)}")
     return dataclasses.replace(config, **overrides)
 
 

@@ -122,8 +122,11 @@ def hand_cube_pairs(m: mujoco.MjModel) -> list[int]:
     """Indices of the explicit contact pairs between the hand (palm, finger links) and a cube."""
     cubes = {m.geom(f"{c}_cube").id for c in CUBES}
     hand = {i for i in range(m.ngeom) if m.geom(i).name.startswith(("palm", "finger"))}
-    return [i for i in range(m.npair) if {m.pair_geom1[i], m.pair_geom2[i]} & cubes
-            and {m.pair_geom1[i], m.pair_geom2[i]} & hand]
+    return [
+        i
+        for i in range(m.npair)
+        if {m.pair_geom1[i], m.pair_geom2[i]} & cubes and {m.pair_geom1[i], m.pair_geom2[i]} & hand
+    ]
 
 
 def firm_grip(m: mujoco.MjModel) -> None:
@@ -233,16 +236,28 @@ class Jaco(MjxEnv):
         # actions), and the bin region that the cubes stay in unless thrown out.
         hand_lo, hand_hi = np.array([-0.8, -0.5, -0.05]), np.array([0.8, 1.1, 1.2])
         cube_lo, cube_hi = np.array([-0.25, -0.25, 0.0]), np.array([0.25, 0.25, 0.45])
-        return self._bounds(rng, vel, c.touch_bound, hand_lo, hand_hi, cube_lo, cube_hi, c.cube_linvel_bound,
-                            c.cube_angvel_bound)
+        return self._bounds(
+            rng, vel, c.touch_bound, hand_lo, hand_hi, cube_lo, cube_hi, c.cube_linvel_bound, c.cube_angvel_bound
+        )
 
     def _wide_observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """The boxes before the reach bounds: the arm's whole reach sphere for hand and cubes."""
         rng = self.mj_model.jnt_range[:9]
         work_lo, work_hi = np.array([-1.0, -0.6, -0.1]), np.array([1.0, 1.4, 1.2])
         cube_lo, cube_hi = np.array([-1.0, -1.0, -0.1]), np.array([1.0, 1.0, 1.2])
-        return self._bounds(rng, 2.0 * self._vmax, 20.0, work_lo, work_hi, cube_lo, cube_hi, 2.0, 20.0,
-                            rel_lo=work_lo - work_hi, rel_hi=work_hi - work_lo)
+        return self._bounds(
+            rng,
+            2.0 * self._vmax,
+            20.0,
+            work_lo,
+            work_hi,
+            cube_lo,
+            cube_hi,
+            2.0,
+            20.0,
+            rel_lo=work_lo - work_hi,
+            rel_hi=work_hi - work_lo,
+        )
 
     @staticmethod
     def _bounds(rng, vel, touch, hand_lo, hand_hi, cube_lo, cube_hi, linvel, angvel, rel_lo=None, rel_hi=None):
@@ -303,13 +318,22 @@ class Jaco(MjxEnv):
 
     # -- observation and rewards ---------------------------------------------------------------
     behaviour_feature_names = ("pinch_x", "pinch_y", "pinch_z", "finger_closure", "touch_total") + tuple(
-        f"{c}_{n}" for c in CUBES for n in ("x", "y", "z", "speed", "hand_distance"))
+        f"{c}_{n}" for c in CUBES for n in ("x", "y", "z", "speed", "hand_distance")
+    )
 
     def behaviour_features(self, state: State) -> jax.Array:
         o, S = state.obs, OBS_SLICES
-        parts = [o[S["pinch_site_pos"]], jnp.mean(o[S["finger_joints_pos"]])[None], jnp.sum(o[S["fingertip_sensors"]])[None]]
+        parts = [
+            o[S["pinch_site_pos"]],
+            jnp.mean(o[S["finger_joints_pos"]])[None],
+            jnp.sum(o[S["fingertip_sensors"]])[None],
+        ]
         for c in CUBES:
-            parts += [o[S[f"{c}_pos"]], jnp.linalg.norm(o[S[f"{c}_linvel"]])[None], jnp.linalg.norm(o[S[f"{c}_rel_pos"]])[None]]
+            parts += [
+                o[S[f"{c}_pos"]],
+                jnp.linalg.norm(o[S[f"{c}_linvel"]])[None],
+                jnp.linalg.norm(o[S[f"{c}_rel_pos"]])[None],
+            ]
         return jnp.concatenate(parts).astype(jnp.float32)
 
     def observe(self, data: mjx.Data):
@@ -317,8 +341,12 @@ class Jaco(MjxEnv):
         c = self.config
         pinch = data.site_xpos[self._pinch_site]
         parts = [
-            data.qpos[0:6], data.qvel[0:6], data.qpos[6:9], data.qvel[6:9],
-            data.sensordata[self._touch_adr], pinch,
+            data.qpos[0:6],
+            data.qvel[0:6],
+            data.qpos[6:9],
+            data.qvel[6:9],
+            data.sensordata[self._touch_adr],
+            pinch,
         ]
         rewards = {}
         for i, name in enumerate(CUBES):

@@ -151,9 +151,18 @@ class OP3(MjxEnv):
         )
 
     # -- observation and rewards ---------------------------------------------------------------
-    behaviour_feature_names = ("torso_height", "forward_speed", "lateral_speed", "yaw_rate", "gravity_x",
-                               "gravity_y", "gravity_z", "gyro_x", "gyro_y", "gyro_z") + tuple(
-                                   f"joint_{i}" for i in range(20))
+    behaviour_feature_names = (
+        "torso_height",
+        "forward_speed",
+        "lateral_speed",
+        "yaw_rate",
+        "gravity_x",
+        "gravity_y",
+        "gravity_z",
+        "gyro_x",
+        "gyro_y",
+        "gyro_z",
+    ) + tuple(f"joint_{i}" for i in range(20))
 
     def behaviour_features(self, state: State) -> jax.Array:
         data = state.pipeline_state
@@ -162,9 +171,15 @@ class OP3(MjxEnv):
         across = jnp.array([-heading[1], heading[0]])
         v = data.qvel[:2]
         o = state.obs
-        return jnp.concatenate([data.qpos[2:3], jnp.stack([v @ heading, v @ across, data.qvel[5]]),
-                                o[OBS_SLICES["imu_gravity"]], o[OBS_SLICES["imu_angular_vel"]],
-                                o[OBS_SLICES["joints_pos"]]]).astype(jnp.float32)
+        return jnp.concatenate(
+            [
+                data.qpos[2:3],
+                jnp.stack([v @ heading, v @ across, data.qvel[5]]),
+                o[OBS_SLICES["imu_gravity"]],
+                o[OBS_SLICES["imu_angular_vel"]],
+                o[OBS_SLICES["joints_pos"]],
+            ]
+        ).astype(jnp.float32)
 
     def observe(self, data: mjx.Data, action_filter: jax.Array):
         """Observation, task rewards and the termination flag of a physics state."""

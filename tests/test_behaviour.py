@@ -36,7 +36,9 @@ class LineEnv:
         return jnp.stack([x, x * x])
 
     def _state(self, x):
-        return State(x, jnp.stack([x, jnp.ones(())]), x, (x >= self.threshold).astype(jnp.float32), {"one": jnp.ones(())}, {})
+        return State(
+            x, jnp.stack([x, jnp.ones(())]), x, (x >= self.threshold).astype(jnp.float32), {"one": jnp.ones(())}, {}
+        )
 
 
 def constant_policy(params, obs):
@@ -60,10 +62,16 @@ def test_descriptor_by_hand_pooled_over_rollouts_and_masked():
     res = common.evaluate_policies(env, constant_policy, {"v": vs[:, None]}, key, num_rollouts=3)
     assert res["behaviour"].shape == (3, 4)
     np.testing.assert_array_equal(res["lengths"][2], [4, 5, 4])  # pooled over rollouts of unequal length
-    assert common.behaviour_descriptor_names(env.behaviour_feature_names) == ["x_mean", "x_sq_mean", "x_std", "x_sq_std"]
+    assert common.behaviour_descriptor_names(env.behaviour_feature_names) == [
+        "x_mean",
+        "x_sq_mean",
+        "x_std",
+        "x_sq_std",
+    ]
     for j, v in enumerate(vs):
-        xs = np.concatenate([counted_states(float(v), float(env.reset(jax.random.fold_in(key, i)).pipeline_state))
-                             for i in range(3)])
+        xs = np.concatenate(
+            [counted_states(float(v), float(env.reset(jax.random.fold_in(key, i)).pipeline_state)) for i in range(3)]
+        )
         want = [xs.mean(), (xs**2).mean(), xs.std(), (xs**2).std()]
         np.testing.assert_allclose(res["behaviour"][j], want, rtol=1e-5, atol=1e-6)
     assert res["behaviour"][1, 2] > 0  # v = 0: spread over rollouts' starts only, pooled
@@ -188,8 +196,17 @@ def test_evaluate_bank_writes_the_behaviour_map_beside_the_timeline(tmp_path, ca
     common.bank_create(bank_dir, "line", (np.zeros(2), np.ones(2)), {}, version="test")
     common.bank_append(bank_dir, {"v": vs}, list(range(0, 800, 100)), [0.0] * 8)
     bank = common.load_bank(bank_dir)
-    common.evaluate_bank(str(tmp_path), env, bank, constant_policy, jax.random.PRNGKey(0), 3, snapshot_chunk=3,
-                         title="line", novelty_threshold=0.5)
+    common.evaluate_bank(
+        str(tmp_path),
+        env,
+        bank,
+        constant_policy,
+        jax.random.PRNGKey(0),
+        3,
+        snapshot_chunk=3,
+        title="line",
+        novelty_threshold=0.5,
+    )
     table = common.read_behaviour_csv(tmp_path / common.BEHAVIOUR_CSV)
     np.testing.assert_array_equal(table.episodes, bank.episodes)
     np.testing.assert_array_equal(table.phases, [0, 0, 0, 0, 1, 1, 1, 1])

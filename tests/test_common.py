@@ -112,14 +112,18 @@ def test_toy_chunked_equals_unchunked(toy):
 
 
 def test_toy_done_at_reset_has_length_zero():
-    res = common.evaluate_policies(ToyEnv(threshold=-1.0), constant_policy, {"v": np.ones((1, 1))}, jax.random.PRNGKey(0), 2)
+    res = common.evaluate_policies(
+        ToyEnv(threshold=-1.0), constant_policy, {"v": np.ones((1, 1))}, jax.random.PRNGKey(0), 2
+    )
     np.testing.assert_array_equal(res["lengths"], [[0, 0]])
     np.testing.assert_array_equal(res["one_returns"], [[0, 0]])
 
 
 def test_evaluator_rejects_bad_stacks(toy):
     with pytest.raises(ValueError, match="leading"):
-        common.evaluate_policies(toy, constant_policy, {"v": np.zeros((2, 1)), "u": np.zeros((3, 1))}, jax.random.PRNGKey(0))
+        common.evaluate_policies(
+            toy, constant_policy, {"v": np.zeros((2, 1)), "u": np.zeros((3, 1))}, jax.random.PRNGKey(0)
+        )
     with pytest.raises(ValueError, match="num_rollouts"):
         common.evaluate_policies(toy, constant_policy, {"v": np.zeros((2, 1))}, jax.random.PRNGKey(0), num_rollouts=0)
 
@@ -183,7 +187,9 @@ def test_op3_masking_matches_a_recorded_rollout(op3, bank, full):
     n = common.episode_end(traj["done"])
     assert n == full["lengths"][j, i] < op3.episode_length
     for task in op3.task_names:
-        np.testing.assert_allclose(full[f"{task}_returns"][j, i], traj["rewards"][task][1 : n + 1].sum(), rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(
+            full[f"{task}_returns"][j, i], traj["rewards"][task][1 : n + 1].sum(), rtol=1e-4, atol=1e-6
+        )
 
 
 def test_op3_descriptors_separate_constant_action_policies(op3, bank):
@@ -205,7 +211,13 @@ def test_op3_descriptors_separate_constant_action_policies(op3, bank):
 @pytest.fixture(scope="module")
 def frames(op3, bank, offscreen_gl):
     return common.rollout_frames(
-        op3, linear_policy, common.take_snapshot(bank, 1), jax.random.fold_in(KEY, 0), height=48, width=64, until_done=False
+        op3,
+        linear_policy,
+        common.take_snapshot(bank, 1),
+        jax.random.fold_in(KEY, 0),
+        height=48,
+        width=64,
+        until_done=False,
     )
 
 
@@ -222,7 +234,9 @@ def test_video_decodes_to_frame_count(op3, bank, frames, full, tmp_path):
     assert len(decoded) == len(frames) and decoded[0].shape == (48, 64, 3)
     assert not [p for p in os.listdir(tmp_path) if p.startswith(".")]  # no temp files left
     # until_done stops at the terminating step: the first done of the recorded episode.
-    short = common.rollout_frames(op3, linear_policy, common.take_snapshot(bank, 1), jax.random.fold_in(KEY, 0), height=48, width=64)
+    short = common.rollout_frames(
+        op3, linear_policy, common.take_snapshot(bank, 1), jax.random.fold_in(KEY, 0), height=48, width=64
+    )
     assert len(short) == full["lengths"][1, 0] + 1
 
 
@@ -282,7 +296,14 @@ def test_timeline_csv_and_png(full, tmp_path):
     episodes = np.array([100, 200, 300])
     common.write_timeline_csv(tmp_path / common.TIMELINE_CSV, episodes, full)
     header = (tmp_path / common.TIMELINE_CSV).read_text().splitlines()[0].split(",")
-    assert header == ["episodes", "walk_forward_mean", "walk_forward_std", "walk_backward_mean", "walk_backward_std", "length_mean"]
+    assert header == [
+        "episodes",
+        "walk_forward_mean",
+        "walk_forward_std",
+        "walk_backward_mean",
+        "walk_backward_std",
+        "length_mean",
+    ]
     ep, back = common.read_timeline_csv(tmp_path / common.TIMELINE_CSV)
     np.testing.assert_array_equal(ep, episodes)
     for k, v in back.items():
@@ -310,8 +331,10 @@ def test_select_snapshots():
 
 # -- learning curves ---------------------------------------------------------------------------
 def test_learning_curves(tmp_path):
-    rows_a = [dict(env_steps=s, episodes=s // 10, eval_return_mean=m, eval_return_std=0.5, wall_time=s / 100)
-              for s, m in [(0, 0.0), (100, 1.0), (200, 2.0)]]
+    rows_a = [
+        dict(env_steps=s, episodes=s // 10, eval_return_mean=m, eval_return_std=0.5, wall_time=s / 100)
+        for s, m in [(0, 0.0), (100, 1.0), (200, 2.0)]
+    ]
     rows_b = [(0, 0, 2.0, 0.1, 0.0), (100, 10, 3.0, 0.1, 1.0), (200, 20, 4.0, 0.1, 2.0)]
     (tmp_path / "a").mkdir()
     common.write_learning_curve_csv(tmp_path / "a" / common.LEARNING_CURVE_CSV, rows_a)
@@ -322,8 +345,12 @@ def test_learning_curves(tmp_path):
     common.write_learning_curve_csv(tmp_path / "c.csv", [(50, 5, 10.0, 0, 0), (150, 15, 20.0, 0, 1)])
 
     out = tmp_path / "fig5.png"
-    agg = common.plot_learning_curves(out, {"early": [tmp_path / "a", tmp_path / "b.csv"], "none": [tmp_path / "b.csv"]},
-                                      sigma=0, table_path=tmp_path / "fig5.csv")
+    agg = common.plot_learning_curves(
+        out,
+        {"early": [tmp_path / "a", tmp_path / "b.csv"], "none": [tmp_path / "b.csv"]},
+        sigma=0,
+        table_path=tmp_path / "fig5.csv",
+    )
     assert _png_size(out) == (700, 450)
     np.testing.assert_allclose(agg["early"]["x"], [0, 100, 200])
     np.testing.assert_allclose(agg["early"]["mean"], [1, 2, 3])
@@ -333,12 +360,23 @@ def test_learning_curves(tmp_path):
     assert len((tmp_path / "fig5.csv").read_text().splitlines()) == 1 + 6
     smoothed = common.aggregate_runs([common.read_learning_curve_csv(tmp_path / "b.csv")])
     np.testing.assert_allclose(smoothed["mean"], common.exponential_smooth([2.0, 3.0, 4.0], 1.5))
-    mixed = common.aggregate_runs([common.read_learning_curve_csv(p) for p in (tmp_path / "b.csv", tmp_path / "c.csv")], sigma=0)
+    mixed = common.aggregate_runs(
+        [common.read_learning_curve_csv(p) for p in (tmp_path / "b.csv", tmp_path / "c.csv")], sigma=0
+    )
     assert mixed["x"][0] == 50 and mixed["x"][-1] == 150 and len(mixed["x"]) == 200
     np.testing.assert_allclose(mixed["raw_mean"][[0, -1]], [(2.5 + 10) / 2, (3.5 + 20) / 2])
 
-    common.main(["plot-curves", "--out", str(tmp_path / "cli.png"), "--x", "episodes",
-                 f"early={tmp_path / 'a'},{tmp_path / 'b.csv'}", f"sacx={tmp_path / 'c.csv'}"])
+    common.main(
+        [
+            "plot-curves",
+            "--out",
+            str(tmp_path / "cli.png"),
+            "--x",
+            "episodes",
+            f"early={tmp_path / 'a'},{tmp_path / 'b.csv'}",
+            f"sacx={tmp_path / 'c.csv'}",
+        ]
+    )
     assert _png_size(tmp_path / "cli.png") == (700, 450)
     assert (tmp_path / "cli.csv").exists()
     with pytest.raises(ValueError, match="LABEL=RUN"):
@@ -387,7 +425,9 @@ def test_checkpoint_due_by_iterations_or_wall_time():
     assert common.checkpoint_due(50, 50, 1.0, 600.0) and not common.checkpoint_due(49, 50, 1.0, 600.0)
     assert common.checkpoint_due(49, 50, 600.0, 600.0)  # wall time alone
     assert not common.checkpoint_due(49, 50, 10_000.0, 0.0)  # 0 turns the clock off ...
-    assert not common.checkpoint_due(7, 0, 1.0, 600.0) and common.checkpoint_due(7, 0, 601.0, 600.0)  # ... and iterations
+    assert not common.checkpoint_due(7, 0, 1.0, 600.0) and common.checkpoint_due(
+        7, 0, 601.0, 600.0
+    )  # ... and iterations
 
 
 def test_file_digests_find_a_truncated_changed_or_missing_file(tmp_path):
@@ -464,7 +504,9 @@ def test_quiet_third_party_moves_warnings_to_a_file_and_keeps_errors(tmp_path):
     finally:
         absl.removeHandler(handler)
     assert seen == ["a real error", "after"]
-    assert (tmp_path / "third_party.log").read_text() == "WARNING absl Removing existing directory since it is not finalized.\n"
+    assert (
+        tmp_path / "third_party.log"
+    ).read_text() == "WARNING absl Removing existing directory since it is not finalized.\n"
 
 
 def test_keep_redrawing_refreshes_until_stopped():
@@ -491,8 +533,13 @@ def test_importing_the_scripts_prints_nothing():
     import sys
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    r = subprocess.run([sys.executable, "-c", "import selmo_mjx, rhpo_mjx, sacx_mjx"], cwd=repo, capture_output=True,
-                       text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-c", "import selmo_mjx, rhpo_mjx, sacx_mjx"],
+        cwd=repo,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout == "" and "warp" not in r.stderr, (r.stdout, r.stderr[-2000:])
 
@@ -509,17 +556,25 @@ def test_run_config_is_checked_and_each_refusal_names_its_file(tmp_path):
     path = run / "config.json"
     config = json.loads(path.read_text())
     for text, message in [
-            ("[]", f"{path} is damaged (a JSON list, not the run's flags); restore it from a copy"),
-            (json.dumps(config)[:50], f"{path} is damaged (JSONDecodeError: "),
-            (json.dumps({**config, "num_envs": "four"}), f"{path} is damaged: num_envs is 'four', not of type int; correct it"),
-            (json.dumps({**config, "aux": [1]}), f"{path} is damaged: aux is [1], not of type tuple[str, ...]"),
-            (json.dumps({**config, "schedule": "sacz"}), f"{path} is damaged: schedule is 'sacz', not of type Literal"),
-            (json.dumps({**config, "episode_length": True}), f"{path} is damaged: episode_length is True, not of type int"),
-            (json.dumps({**config, "env_config": [], "eta_r": 1}), f"{path} is damaged: it sets env_config, eta_r, which "
-                                                                   "sacx_mjx.py does not know; correct it"),
-            (json.dumps({k: v for k, v in config.items() if k != "aux"}), f"{path} is damaged: it lacks aux; correct it"),
-            (json.dumps({k: v for k, v in config.items() if k != "config_version"}),
-             f"{path} was written by an older version of selmo-mjx, which this one does not continue: start a new run")]:
+        ("[]", f"{path} is damaged (a JSON list, not the run's flags); restore it from a copy"),
+        (json.dumps(config)[:50], f"{path} is damaged (JSONDecodeError: "),
+        (
+            json.dumps({**config, "num_envs": "four"}),
+            f"{path} is damaged: num_envs is 'four', not of type int; correct it",
+        ),
+        (json.dumps({**config, "aux": [1]}), f"{path} is damaged: aux is [1], not of type tuple[str, ...]"),
+        (json.dumps({**config, "schedule": "sacz"}), f"{path} is damaged: schedule is 'sacz', not of type Literal"),
+        (json.dumps({**config, "episode_length": True}), f"{path} is damaged: episode_length is True, not of type int"),
+        (
+            json.dumps({**config, "env_config": [], "eta_r": 1}),
+            f"{path} is damaged: it sets env_config, eta_r, which sacx_mjx.py does not know; correct it",
+        ),
+        (json.dumps({k: v for k, v in config.items() if k != "aux"}), f"{path} is damaged: it lacks aux; correct it"),
+        (
+            json.dumps({k: v for k, v in config.items() if k != "config_version"}),
+            f"{path} was written by an older version of selmo-mjx, which this one does not continue: start a new run",
+        ),
+    ]:
         path.write_text(text)
         with pytest.raises(ValueError) as e:
             common.read_run_config(str(run), sacx_mjx.Args, "sacx_mjx.py")
@@ -527,7 +582,9 @@ def test_run_config_is_checked_and_each_refusal_names_its_file(tmp_path):
     path.write_text(json.dumps(config))
     with pytest.raises(ValueError, match=f"^{path} was written by sacx_mjx.py, not rhpo_mjx.py: use sacx_mjx.py$"):
         common.read_run_config(str(run), sacx_mjx.Args, "rhpo_mjx.py")
-    with pytest.raises(ValueError, match=f"^{tmp_path} has no config.json: pass a run directory that sacx_mjx.py wrote"):
+    with pytest.raises(
+        ValueError, match=f"^{tmp_path} has no config.json: pass a run directory that sacx_mjx.py wrote"
+    ):
         common.read_run_config(str(tmp_path), sacx_mjx.Args, "sacx_mjx.py")
 
 
@@ -539,8 +596,10 @@ def test_a_run_root_that_cannot_hold_runs_is_one_line_from_every_script(tmp_path
     for main, argv in [(selmo_mjx.main, []), (rhpo_mjx.main, ["--phase", "none"]), (sacx_mjx.main, [])]:
         with pytest.raises(SystemExit) as e:
             main(["--run-root", "/dev/null/runs", *argv])
-        assert str(e.value).endswith("error: --run-root /dev/null/runs cannot hold run directories: /dev/null is not a "
-                                     "folder; pass a folder (one that does not exist yet is made)"), str(e.value)
+        assert str(e.value).endswith(
+            "error: --run-root /dev/null/runs cannot hold run directories: /dev/null is not a "
+            "folder; pass a folder (one that does not exist yet is made)"
+        ), str(e.value)
     common.check_run_root(str(tmp_path / "not" / "yet"))  # made when the run starts
     assert os.listdir(tmp_path) == []
 
@@ -551,19 +610,24 @@ def test_run_command_ends_each_failure_in_one_line():
     def fails(e):
         def run():
             raise e
+
         return run
 
     for e, code in [
-            (ValueError("--num-envs must be positive"), "x.py: error: --num-envs must be positive"),
-            (OSError(errno.ENOSPC, "No space left on device", "runs/r/bank/chunk_1"),
-             "x.py: error: No space left on device (runs/r/bank/chunk_1): free space on that disk; a run continues "
-             "from its last checkpoint with --resume RUN (the checkpoints written so far are intact)"),
-            (common.Stopped(15, 7, "python x.py --resume runs/r"), 143)]:
+        (ValueError("--num-envs must be positive"), "x.py: error: --num-envs must be positive"),
+        (
+            OSError(errno.ENOSPC, "No space left on device", "runs/r/bank/chunk_1"),
+            "x.py: error: No space left on device (runs/r/bank/chunk_1): free space on that disk; a run continues "
+            "from its last checkpoint with --resume RUN (the checkpoints written so far are intact)",
+        ),
+        (common.Stopped(15, 7, "python x.py --resume runs/r"), 143),
+    ]:
         with pytest.raises(SystemExit) as exit_:
             common.run_command("x.py", fails(e))
         assert exit_.value.code == code
     assert str(common.Stopped(2, 7, "python x.py --resume runs/r")) == (
-        "stopped by SIGINT at iteration 7, with its checkpoint; continue with: python x.py --resume runs/r")
+        "stopped by SIGINT at iteration 7, with its checkpoint; continue with: python x.py --resume runs/r"
+    )
     assert common.run_command("x.py", lambda: "runs/r") == "runs/r"
 
 
@@ -620,15 +684,18 @@ def test_stop_on_signals_says_so_at_once_and_a_second_ctrl_c_exits_now():
     import sys
     import time
 
-    code = ("import sys, time, common\n"
-            "received, undo = common.stop_on_signals(lambda name: f'{name}: stopping')\n"
-            "print('ready', flush=True)\n"
-            "while not received(): time.sleep(0.01)\n"
-            "print('asked', received(), flush=True)\n"
-            "time.sleep(60)\n")
+    code = (
+        "import sys, time, common\n"
+        "received, undo = common.stop_on_signals(lambda name: f'{name}: stopping')\n"
+        "print('ready', flush=True)\n"
+        "while not received(): time.sleep(0.01)\n"
+        "print('asked', received(), flush=True)\n"
+        "time.sleep(60)\n"
+    )
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    child = subprocess.Popen([sys.executable, "-c", code], cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             text=True)
+    child = subprocess.Popen(
+        [sys.executable, "-c", code], cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     assert child.stdout.readline() == "ready\n"
     child.send_signal(signal.SIGINT)
     assert child.stdout.readline() == f"asked {int(signal.SIGINT)}\n"
@@ -651,9 +718,11 @@ def test_help_answers_before_jax_loads():
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     for script in ("selmo_mjx.py", "rhpo_mjx.py", "sacx_mjx.py"):
-        code = (f"import runpy, sys\nsys.argv = [{script!r}, '--help']\n"
-                f"try:\n    runpy.run_path({script!r}, run_name='__main__')\nexcept SystemExit as e:\n"
-                f"    print('exit', e.code, 'jax' in sys.modules, file=sys.stderr)\n")
+        code = (
+            f"import runpy, sys\nsys.argv = [{script!r}, '--help']\n"
+            f"try:\n    runpy.run_path({script!r}, run_name='__main__')\nexcept SystemExit as e:\n"
+            f"    print('exit', e.code, 'jax' in sys.modules, file=sys.stderr)\n"
+        )
         r = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, timeout=120)
         assert r.stderr.strip().splitlines()[-1] == "exit 0 False", (script, r.stderr[-2000:])
         assert "--resume" in r.stdout and "--total-" in r.stdout

@@ -90,7 +90,12 @@ def test_observation_layout_and_bounds(env, first_state):
     assert np.all(np.isfinite(obs))
     sizes = [s.stop - s.start for s in OBS_SLICES.values()]
     assert sum(sizes) == 72 and list(OBS_SLICES)[:6] == [
-        "arm_joints_pos", "arm_joints_vel", "finger_joints_pos", "finger_joints_vel", "fingertip_sensors", "pinch_site_pos",
+        "arm_joints_pos",
+        "arm_joints_vel",
+        "finger_joints_pos",
+        "finger_joints_vel",
+        "fingertip_sensors",
+        "pinch_site_pos",
     ]
     assert OBS_SLICES["red_rel_pos"].start == 24 and OBS_SLICES["blue_rel_pos"].start == 48
     qpos, qvel = np.asarray(d.qpos), np.asarray(d.qvel)
@@ -150,10 +155,16 @@ def test_behaviour_features_for_the_reset_states(env, first_state):
     assert f.shape == (N_ENVS, len(env.behaviour_feature_names)) == (N_ENVS, 15)
     feat = {n: f[:, i] for i, n in enumerate(env.behaviour_feature_names)}
     obs = np.asarray(first_state.obs)
-    np.testing.assert_array_equal(np.stack([feat["pinch_x"], feat["pinch_y"], feat["pinch_z"]], 1), obs[:, OBS_SLICES["pinch_site_pos"]])
+    np.testing.assert_array_equal(
+        np.stack([feat["pinch_x"], feat["pinch_y"], feat["pinch_z"]], 1), obs[:, OBS_SLICES["pinch_site_pos"]]
+    )
     for c in ("red", "blue"):
-        np.testing.assert_array_equal(np.stack([feat[f"{c}_x"], feat[f"{c}_y"], feat[f"{c}_z"]], 1), obs[:, OBS_SLICES[f"{c}_pos"]])
-        np.testing.assert_allclose(feat[f"{c}_hand_distance"], np.linalg.norm(obs[:, OBS_SLICES[f"{c}_rel_pos"]], axis=1), rtol=1e-6)
+        np.testing.assert_array_equal(
+            np.stack([feat[f"{c}_x"], feat[f"{c}_y"], feat[f"{c}_z"]], 1), obs[:, OBS_SLICES[f"{c}_pos"]]
+        )
+        np.testing.assert_allclose(
+            feat[f"{c}_hand_distance"], np.linalg.norm(obs[:, OBS_SLICES[f"{c}_rel_pos"]], axis=1), rtol=1e-6
+        )
         np.testing.assert_allclose(feat[f"{c}_speed"], 0.0, atol=1e-6)  # at rest after a reset
     np.testing.assert_allclose(feat["finger_closure"], obs[:, OBS_SLICES["finger_joints_pos"]].mean(1), rtol=1e-6)
     np.testing.assert_allclose(feat["touch_total"], 0.0)
@@ -206,7 +217,9 @@ def test_actions_are_clipped_velocity_targets(env, train, first_state):
     held = state
     for _ in range(3):
         held = step(_no_reset(held), jnp.zeros((N_ENVS, 9)))
-    np.testing.assert_allclose(np.asarray(held.pipeline_state.qpos)[:, :9], np.asarray(state.pipeline_state.qpos)[:, :9], atol=2e-3)
+    np.testing.assert_allclose(
+        np.asarray(held.pipeline_state.qpos)[:, :9], np.asarray(state.pipeline_state.qpos)[:, :9], atol=2e-3
+    )
 
 
 def test_rewards_for_set_states(env, observe):
@@ -247,7 +260,13 @@ def test_rewards_for_set_states(env, observe):
     assert r["reach_red"] == 1.0 and r["lift_red"] == 0.0
     # move_red: the red cube's linear speed above move_speed; blue moving or spinning is not it.
     speed = env.config.move_speed
-    for i, v, expected in ((9, 2 * speed, 1.0), (10, -2 * speed, 1.0), (9, 0.5 * speed, 0.0), (15, 2 * speed, 0.0), (12, 5.0, 0.0)):
+    for i, v, expected in (
+        (9, 2 * speed, 1.0),
+        (10, -2 * speed, 1.0),
+        (9, 0.5 * speed, 0.0),
+        (15, 2 * speed, 0.0),
+        (12, 5.0, 0.0),
+    ):
         qvel = np.zeros(env.mj_model.nv)
         qvel[i] = v
         assert rewards(home, qvel)["move_red"] == expected, (i, v)
@@ -315,16 +334,22 @@ def test_a_scripted_grasp_lifts_the_red_cube(env, train, first_state):
         d = _c_data(env, np.asarray(state.pipeline_state.qpos[0]), np.asarray(state.pipeline_state.qvel[0]))
         mujoco.mj_jacSite(m, d, jac_pos, jac_rot, site)
         rot = d.site_xmat[site].reshape(3, 3)
-        twist = np.concatenate([np.clip(2.0 * (target - d.site_xpos[site]), -0.1, 0.1),
-                                sum(np.cross(rot[:, i], hand_down[:, i]) for i in range(3))])
+        twist = np.concatenate(
+            [
+                np.clip(2.0 * (target - d.site_xpos[site]), -0.1, 0.1),
+                sum(np.cross(rot[:, i], hand_down[:, i]) for i in range(3)),
+            ]
+        )
         dq = np.linalg.lstsq(np.vstack([jac_pos[:, :6], jac_rot[:, :6]]), twist, rcond=None)[0]
         a = np.concatenate([np.clip(dq / env._vmax[:6], -1, 1), np.full(3, fingers)])
         return jnp.asarray(np.tile(a, (N_ENVS, 1)), jnp.float32)
 
     lifted, obs = [], []
-    for target, fingers, steps in [(qpos[9:12], -1.0, 60),  # descend, fingers open
-                                   (None, 1.0, 20),  # close where the hand is
-                                   (np.array([above[0], above[1], half + 0.2]), 1.0, 60)]:  # raise
+    for target, fingers, steps in [
+        (qpos[9:12], -1.0, 60),  # descend, fingers open
+        (None, 1.0, 20),  # close where the hand is
+        (np.array([above[0], above[1], half + 0.2]), 1.0, 60),
+    ]:  # raise
         hold = target is None
         for _ in range(steps):
             goal = np.asarray(state.pipeline_state.site_xpos[0, site]) if hold else target
@@ -362,7 +387,7 @@ def test_the_firm_grip_holds_a_lifted_cube_for_a_whole_episode(firm):
     np.testing.assert_array_equal(m.pair_solimp[same], base.pair_solimp[same])
     np.testing.assert_array_equal(m.actuator_gainprm[:6], base.actuator_gainprm[:6])
 
-    site, red, half = m.site("pinchsite").id, slice(9, 12), firm_env._cube_half
+    site, half = m.site("pinchsite").id, firm_env._cube_half
     episode = firm_env.episode_length
     above = _c_data(firm_env, _home(firm_env)).site_xpos[site].copy()
     qpos = _home(firm_env)
@@ -379,8 +404,12 @@ def test_the_firm_grip_holds_a_lifted_cube_for_a_whole_episode(firm):
         mujoco.mj_jacSite(m, d, jac_pos, jac_rot, site)
         rot = d.site_xmat[site].reshape(3, 3)
         target = d.site_xpos[site] if target is None else target
-        twist = np.concatenate([np.clip(2.0 * (target - d.site_xpos[site]), -0.1, 0.1),
-                                sum(np.cross(rot[:, k], hand_down[:, k]) for k in range(3))])
+        twist = np.concatenate(
+            [
+                np.clip(2.0 * (target - d.site_xpos[site]), -0.1, 0.1),
+                sum(np.cross(rot[:, k], hand_down[:, k]) for k in range(3)),
+            ]
+        )
         dq = np.linalg.lstsq(np.vstack([jac_pos[:, :6], jac_rot[:, :6]]), twist, rcond=None)[0]
         return np.clip(dq / firm_env._vmax[:6], -1, 1)
 
@@ -401,7 +430,7 @@ def test_the_firm_grip_holds_a_lifted_cube_for_a_whole_episode(firm):
     assert np.all(first < 100), first
     # Held from its first lifted step to the episode's end, in every env: it never drops.
     for i in range(N_ENVS):
-        assert lifted[first[i]:, i].all(), (i, np.nonzero(~lifted[first[i]:, i].astype(bool))[0][:5] + first[i])
+        assert lifted[first[i] :, i].all(), (i, np.nonzero(~lifted[first[i] :, i].astype(bool))[0][:5] + first[i])
 
 
 def test_no_early_termination_and_fresh_auto_reset(env, train, first_state):
@@ -421,7 +450,9 @@ def test_no_early_termination_and_fresh_auto_reset(env, train, first_state):
             new_obs, last_obs = np.asarray(state.obs), np.asarray(state.info["obs_before_reset"])
             assert np.min(np.abs(new_obs - first_obs).max(axis=1)) > 1e-3, "auto-reset replayed the first state"
             assert np.min(np.abs(new_obs - last_obs).max(axis=1)) > 1e-3
-            np.testing.assert_array_equal(new_obs[:, OBS_SLICES["arm_joints_pos"]], np.asarray(state.pipeline_state.qpos[:, :6]))
+            np.testing.assert_array_equal(
+                new_obs[:, OBS_SLICES["arm_joints_pos"]], np.asarray(state.pipeline_state.qpos[:, :6])
+            )
             assert np.all(np.asarray(state.info["episode_metrics"]["length"]) == EPISODE)
             assert set(env.task_names) <= set(state.info["episode_metrics"])
         if t == EPISODE + 1:

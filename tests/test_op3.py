@@ -67,9 +67,7 @@ def test_observation_layout(env, jitted):
     assert low.shape == high.shape == (49,) and np.all(low < high)
     assert np.all((obs >= low) & (obs <= high))
     # The filter starts where the noisy joints are, so the first targets hold the spawn pose.
-    np.testing.assert_allclose(
-        env._ctrl_mid + env._ctrl_half * state.info["action_filter"], data.qpos[7:], atol=1e-6
-    )
+    np.testing.assert_allclose(env._ctrl_mid + env._ctrl_half * state.info["action_filter"], data.qpos[7:], atol=1e-6)
 
 
 def test_action_filter_math(env, jitted):
@@ -122,7 +120,12 @@ def test_walk_rewards_for_set_velocities(env, jitted, pipeline_init):
         qpos = stand.copy()
         qpos[3:7] = _rotation_quat([0, 0, 1], yaw)
         heading = np.array([np.cos(np.deg2rad(yaw)), np.sin(np.deg2rad(yaw))])
-        for v, forward, backward in [(0.0, 0.0, 0.0), (0.5 * speed, 0.5, 0.0), (2 * speed, 1.0, 0.0), (-0.5 * speed, 0.0, 0.5)]:
+        for v, forward, backward in [
+            (0.0, 0.0, 0.0),
+            (0.5 * speed, 0.5, 0.0),
+            (2 * speed, 1.0, 0.0),
+            (-0.5 * speed, 0.0, 0.5),
+        ]:
             qvel = np.zeros(env.mj_model.nv)
             qvel[:2] = v * heading
             _, rewards, done = observe(_data_at(pipeline_init, qpos, qvel), zero_filter)
@@ -149,8 +152,11 @@ def test_behaviour_features_for_a_set_state(env, jitted, pipeline_init):
     names = env.behaviour_feature_names
     assert f.shape == (len(names),) == (30,) and f.dtype == np.float32
     feat = dict(zip(names, f))
-    np.testing.assert_allclose([feat["torso_height"], feat["forward_speed"], feat["lateral_speed"], feat["yaw_rate"]],
-                               [qpos[2], 0.2, -0.3, 0.7], atol=1e-5)
+    np.testing.assert_allclose(
+        [feat["torso_height"], feat["forward_speed"], feat["lateral_speed"], feat["yaw_rate"]],
+        [qpos[2], 0.2, -0.3, 0.7],
+        atol=1e-5,
+    )
     np.testing.assert_allclose(f[-20:], qpos[7:], atol=1e-6)  # the pose
 
 
@@ -203,7 +209,9 @@ def test_batched_training_env_and_fresh_auto_reset():
     assert np.min(np.abs(new_obs - first_obs).max(axis=1)) > 1e-4, "auto-reset replayed the first state"
     assert np.min(np.abs(new_obs - last_obs).max(axis=1)) > 1e-4
     np.testing.assert_array_equal(new_obs[:, OBS_SLICES["joints_pos"]], np.asarray(state.pipeline_state.qpos[:, 7:]))
-    np.testing.assert_array_equal(new_obs[:, OBS_SLICES["action_filter_state"]], np.asarray(state.info["action_filter"]))
+    np.testing.assert_array_equal(
+        new_obs[:, OBS_SLICES["action_filter_state"]], np.asarray(state.info["action_filter"])
+    )
     assert np.all(np.asarray(state.info["episode_metrics"]["length"]) == 3)
     state = step(state, action)
     assert np.all(np.asarray(state.done) == 0.0) and np.all(np.asarray(state.info["steps"]) == 1)

@@ -21,8 +21,9 @@ import selmo_mjx
 from same_seed import assert_same_seed
 
 OBS, ACT = 72, 9  # JACO
-TINY_NETS = dict(policy_hidden=(16,), high_level_hidden=(16,), critic_hidden=(16, 16), num_action_samples=3,
-                 target_update_period=3)
+TINY_NETS = dict(
+    policy_hidden=(16,), high_level_hidden=(16,), critic_hidden=(16, 16), num_action_samples=3, target_update_period=3
+)
 
 
 # -- mixture maths ----------------------------------------------------------------------------------
@@ -41,7 +42,9 @@ def test_mixture_log_prob_matches_hand_computation():
     got = float(rh.mixture_log_prob(*(jnp.asarray(x, jnp.float32) for x in (a, logits, means, stds))))
     assert got == pytest.approx(want, rel=1e-5)
     # batched over leading axes too, and one component = its Gaussian
-    got1 = rh.mixture_log_prob(jnp.asarray(a)[None], jnp.zeros((1, 1)), jnp.asarray(means[:1])[None], jnp.asarray(stds[:1])[None])
+    got1 = rh.mixture_log_prob(
+        jnp.asarray(a)[None], jnp.zeros((1, 1)), jnp.asarray(means[:1])[None], jnp.asarray(stds[:1])[None]
+    )
     assert float(got1[0]) == pytest.approx(math.log(normal(a[0], 0, 1) * normal(a[1], 0, 0.5)), rel=1e-5)
 
 
@@ -66,8 +69,9 @@ def test_deterministic_actions():
     means = jnp.array([[0.5, -0.5], [-0.2, 3.0]])
     np.testing.assert_allclose(rh.deterministic_action(logits, means, None, "argmax_component"), [-0.2, 1.0])
     w = np.exp([0.0, 2.0]) / np.exp([0.0, 2.0]).sum()
-    np.testing.assert_allclose(rh.deterministic_action(logits, means, None, "mixture_mean"),
-                               np.clip(w @ np.asarray(means), -1, 1), rtol=1e-6)
+    np.testing.assert_allclose(
+        rh.deterministic_action(logits, means, None, "mixture_mean"), np.clip(w @ np.asarray(means), -1, 1), rtol=1e-6
+    )
 
 
 # -- learner on a synthetic replay: only the trainable parts move -------------------------------------
@@ -87,8 +91,7 @@ def _spec(k):
 
 @pytest.mark.parametrize("k", [2, 0])
 def test_learner_updates_only_trainable_parts(k):
-    args = rh.Args(traj_len=4, batch_size=4, replay_size=8, learning_starts=1, max_samples_per_traj=1000,
-                   **TINY_NETS)
+    args = rh.Args(traj_len=4, batch_size=4, replay_size=8, learning_starts=1, max_samples_per_traj=1000, **TINY_NETS)
     spec = _spec(k)
     nets = rh.make_nets(args, spec)
     policy_tx, critic_tx, dual_tx = rh.make_optimizers(args)
@@ -96,18 +99,45 @@ def test_learner_updates_only_trainable_parts(k):
     frozen = jax.tree.map(jnp.asarray, _random_snapshots(k)) if k else None
     kk = jax.random.split(jax.random.PRNGKey(2), 4)
     T = args.traj_len
-    example = dict(obs=jnp.zeros((T, OBS)), action=jnp.zeros((T, ACT)), logp=jnp.zeros((T,)),
-                   next_obs=jnp.zeros((T, OBS)), reward=jnp.zeros((T,)), terminal=jnp.zeros((T,)),
-                   done=jnp.zeros((T,)), component=jnp.zeros((T,), jnp.int32))
+    example = dict(
+        obs=jnp.zeros((T, OBS)),
+        action=jnp.zeros((T, ACT)),
+        logp=jnp.zeros((T,)),
+        next_obs=jnp.zeros((T, OBS)),
+        reward=jnp.zeros((T,)),
+        terminal=jnp.zeros((T,)),
+        done=jnp.zeros((T,)),
+        component=jnp.zeros((T,), jnp.int32),
+    )
     obs = jax.random.uniform(kk[0], (8, T + 1, OBS), minval=-1, maxval=1)
     action = jnp.clip(jax.random.normal(kk[1], (8, T, ACT)) * 0.5, -1, 1)
-    items = dict(obs=obs[:, :-1], action=action, logp=jnp.full((8, T), -5.0), next_obs=obs[:, 1:],
-                 reward=(action[..., 0] > 0).astype(jnp.float32), terminal=jnp.zeros((8, T)),
-                 done=jnp.zeros((8, T)).at[:, -1].set(1.0), component=jnp.zeros((8, T), jnp.int32))
+    items = dict(
+        obs=obs[:, :-1],
+        action=action,
+        logp=jnp.full((8, T), -5.0),
+        next_obs=obs[:, 1:],
+        reward=(action[..., 0] > 0).astype(jnp.float32),
+        terminal=jnp.zeros((8, T)),
+        done=jnp.zeros((8, T)).at[:, -1].set(1.0),
+        component=jnp.zeros((8, T), jnp.int32),
+    )
     replay = rh.replay_insert(rh.replay_init(8, example), items)
-    ts = rh.TrainState(None, jnp.zeros(()), params, params, critic, critic, frozen, policy_tx.init(params),
-                       critic_tx.init(critic), duals, dual_tx.init(duals), replay, jnp.zeros((), jnp.int32),
-                       jax.random.PRNGKey(3))
+    ts = rh.TrainState(
+        None,
+        jnp.zeros(()),
+        params,
+        params,
+        critic,
+        critic,
+        frozen,
+        policy_tx.init(params),
+        critic_tx.init(critic),
+        duals,
+        dual_tx.init(duals),
+        replay,
+        jnp.zeros((), jnp.int32),
+        jax.random.PRNGKey(3),
+    )
     frozen_before = jax.device_get(frozen)
     step = rh.make_learner_step(args, spec, nets)
     ts2, (ok, stats) = jax.jit(lambda ts: jax.lax.scan(step, ts, jax.random.split(jax.random.PRNGKey(4), 10)))(ts)
@@ -117,7 +147,9 @@ def test_learner_updates_only_trainable_parts(k):
         assert x.dtype == y.dtype
         np.testing.assert_array_equal(x, np.asarray(y))  # bit-identical
     # the trainable component, the critic, and (with skills) the high level did move
-    moved = lambda a, b: any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))  # noqa: E731
+    moved = lambda a, b: any(
+        not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))
+    )
     assert moved(params["comp"], ts2.params["comp"]) and moved(critic, ts2.critic_params)
     assert moved(params["high"], ts2.params["high"]) == (k > 0)
     # targets copied every 3 steps: after 10 steps they hold step 9's params, not the latest
@@ -166,7 +198,9 @@ def test_interval_sampling():
 
 def _write_bank(path, env="jaco", n=31, spacing=100):
     low, high = -np.ones(OBS), np.ones(OBS)
-    common.bank_create(str(path), env, (low, high), {"policy_init_scale": 0.7, "policy_min_scale": 1e-6}, version="test")
+    common.bank_create(
+        str(path), env, (low, high), {"policy_init_scale": 0.7, "policy_min_scale": 1e-6}, version="test"
+    )
     common.bank_append(str(path), _random_snapshots(n), [i * spacing for i in range(n)], [float(i) for i in range(n)])
     return str(path)
 
@@ -183,7 +217,10 @@ def test_load_skills_from_bank_and_run_dir(bank):
     full = common.load_bank(bank)
     for x, y in zip(jax.tree.leaves(skills.params), jax.tree.leaves(full.params)):
         np.testing.assert_array_equal(x, y[list(skills.indices)])
-    assert rh.load_skills(dataclasses.replace(args, bank=os.path.join(bank, "manifest.json")), OBS, ACT).indices == skills.indices
+    assert (
+        rh.load_skills(dataclasses.replace(args, bank=os.path.join(bank, "manifest.json")), OBS, ACT).indices
+        == skills.indices
+    )
     assert rh.load_skills(dataclasses.replace(args, phase="none"), OBS, ACT).num == 0
     with pytest.raises(ValueError, match="needs --bank"):
         rh.load_skills(dataclasses.replace(args, bank=None), OBS, ACT)
@@ -199,9 +236,14 @@ def _planted_behaviours(labels, seed=0):
 
 def _write_behaviour(run_dir, episodes, descriptors):
     """The behaviour.csv that selmo_mjx.py's evaluation writes beside a run's bank."""
-    common.write_behaviour_csv(os.path.join(run_dir, common.BEHAVIOUR_CSV), episodes, descriptors,
-                               [f"f{i}_mean" for i in range(descriptors.shape[1])], common.segment_phases(descriptors),
-                               common.novelty(descriptors))
+    common.write_behaviour_csv(
+        os.path.join(run_dir, common.BEHAVIOUR_CSV),
+        episodes,
+        descriptors,
+        [f"f{i}_mean" for i in range(descriptors.shape[1])],
+        common.segment_phases(descriptors),
+        common.novelty(descriptors),
+    )
 
 
 def test_auto_phase_picks_one_skill_per_planted_behaviour(tmp_path, capsys, monkeypatch):
@@ -229,8 +271,10 @@ def test_auto_phase_picks_one_skill_per_planted_behaviour(tmp_path, capsys, monk
     os.remove(run / common.BEHAVIOUR_CSV)
     assert rh.load_skills(args, OBS, ACT).indices == skills.indices
     err = capsys.readouterr().err.splitlines()
-    assert len(err) == 2 and err[0].endswith("selmo_run/behaviour.csv holds other snapshots: evaluating 13 snapshots x "
-                                              "20 rollouts for their behaviour (selmo_mjx.py --evaluate RUN writes it for reuse)")
+    assert len(err) == 2 and err[0].endswith(
+        "selmo_run/behaviour.csv holds other snapshots: evaluating 13 snapshots x "
+        "20 rollouts for their behaviour (selmo_mjx.py --evaluate RUN writes it for reuse)"
+    )
     assert "behaviour.csv not found: evaluating 13 snapshots" in err[1]
     assert [c[:2] for c in calls] == [(13, 20)] * 2 and "lift_red" in calls[0][2]
     with pytest.raises(ValueError, match="12 snapshots besides the initial policy, --num-skills 13 needs at least 13"):
@@ -259,9 +303,11 @@ def test_wrong_env_and_damaged_bank_refused(tmp_path, capsys):
 
 
 def test_bad_seed_counts_refused_before_a_run_dir_is_made(tmp_path):
-    for argv, match in [(["--num-seeds", "0"], "--num-seeds must be positive"),
-                        (["--num-seeds", "2", "--track"], "use --num-seeds 1 with --track"),
-                        (["--checkpoint-every-s", "-5"], "--checkpoint-every-s must be >= 0, got -5.0")]:
+    for argv, match in [
+        (["--num-seeds", "0"], "--num-seeds must be positive"),
+        (["--num-seeds", "2", "--track"], "use --num-seeds 1 with --track"),
+        (["--checkpoint-every-s", "-5"], "--checkpoint-every-s must be >= 0, got -5.0"),
+    ]:
         with pytest.raises(SystemExit, match=match):
             rh.main(["--phase", "none", "--run-root", str(tmp_path), *argv])
     assert os.listdir(tmp_path) == []
@@ -269,18 +315,38 @@ def test_bad_seed_counts_refused_before_a_run_dir_is_made(tmp_path):
 
 def test_resume_of_a_run_without_a_checkpoint_says_what_happened(tmp_path):
     for stage in ("no folder", "an unfinished save"):
-        with pytest.raises(ValueError, match="holds no complete checkpoint: the run stopped before it wrote its first "
-                                             "one .* run the rhpo_mjx.py command again without --resume"):
+        with pytest.raises(
+            ValueError,
+            match="holds no complete checkpoint: the run stopped before it wrote its first "
+            "one .* run the rhpo_mjx.py command again without --resume",
+        ):
             common.restore_checkpoint(str(tmp_path), None, "rhpo_mjx.py")
         (tmp_path / "checkpoints" / "25.orbax-checkpoint-tmp-1").mkdir(parents=True, exist_ok=True)
 
 
 # -- JACO smoke run and resume ------------------------------------------------------------------------
 def _tiny(tmp_path, bank, **kw):
-    base = dict(env="jaco", task="lift_red", bank=bank, phase="early", early=(0, 1000), num_skills=2,
-                run_root=str(tmp_path), episode_length=8, num_envs=2, traj_len=4, replay_size=16, batch_size=2,
-                samples_per_insert=2.0, learning_starts=2, total_env_steps=32, eval_every=16, eval_rollouts=2,
-                checkpoint_every=1, **TINY_NETS)
+    base = dict(
+        env="jaco",
+        task="lift_red",
+        bank=bank,
+        phase="early",
+        early=(0, 1000),
+        num_skills=2,
+        run_root=str(tmp_path),
+        episode_length=8,
+        num_envs=2,
+        traj_len=4,
+        replay_size=16,
+        batch_size=2,
+        samples_per_insert=2.0,
+        learning_starts=2,
+        total_env_steps=32,
+        eval_every=16,
+        eval_rollouts=2,
+        checkpoint_every=1,
+        **TINY_NETS,
+    )
     base.update(kw)
     return rh.Args(**base)
 
@@ -293,7 +359,10 @@ def _final_state(run_dir):
     learner = rh.get_learner(args, rh.make_spec(args, env, skills))[1]
     template = learner.init(jax.random.PRNGKey(0)[None], rh.stack_skills([skills]))
     state, host = common.restore_checkpoint(run_dir, template, "rhpo_mjx.py")
-    return (jax.tree.map(lambda x: x[0], state._replace(env_state=None))._replace(env_state=state.env_state), host), skills
+    return (
+        jax.tree.map(lambda x: x[0], state._replace(env_state=None))._replace(env_state=state.env_state),
+        host,
+    ), skills
 
 
 @pytest.fixture(scope="module")
@@ -359,12 +428,17 @@ def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full
     args, pair_dir = full_run
     first = rh.train(_tiny(tmp_path, bank, exp_name="part", total_env_steps=16), progress=False)
     assert rh.parse_args(["--resume", first]).total_env_steps == 16  # not given: the run's own
-    assert rh.parse_args(["--resume", first, "--checkpoint-every", "25"]).checkpoint_every == 25  # given, at its default
+    assert (
+        rh.parse_args(["--resume", first, "--checkpoint-every", "25"]).checkpoint_every == 25
+    )  # given, at its default
     resumed = rh.train(rh.parse_args(["--resume", first, "--total-env-steps", "32"]), progress=False)
     assert resumed == first
     capsys.readouterr()
     rh.train(rh.parse_args(["--resume", first]), progress=False)  # --total-env-steps 32 held: nothing to do
-    assert capsys.readouterr().err.splitlines()[-1] == "1 seed(s) x 2 envs x T=4, 2 learner steps per seed and iteration, 4 iterations"
+    assert (
+        capsys.readouterr().err.splitlines()[-1]
+        == "1 seed(s) x 2 envs x T=4, 2 learner steps per seed and iteration, 4 iterations"
+    )
     (a, host_a), _ = _final_state(alone)
     (b, host_b), _ = _final_state(resumed)
     (c, host_c), _ = _final_state(pair_dir)
@@ -377,8 +451,9 @@ def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full
     assert [r["episodes"] for r in host_c["rows"]] == [r["episodes"] for r in host_a["rows"]]
 
 
-def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(alone, tmp_path, bank, monkeypatch,
-                                                                                capsys):
+def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(
+    alone, tmp_path, bank, monkeypatch, capsys
+):
     """SIGINT in iteration 3: the run finishes it, checkpoints, says so in one line and exits with
     130; resumed it ends bit-exactly where `alone` does. A copy taken right after the checkpoint of
     iteration 2 (what a kill -9 there leaves), resumed, has curves without a hole."""
@@ -398,15 +473,25 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(al
 
     monkeypatch.setattr(common.run, "save_checkpoint", save_then_copy)
     monkeypatch.setattr(common.run, "checkpoint_due", due_then_signal)
-    argv = [w for k, v in dataclasses.asdict(_tiny(tmp_path, bank, exp_name="sig")).items()
-            if v != getattr(rh.Args(), k) for w in common.flag_text(k, v).split()]
+    argv = [
+        w
+        for k, v in dataclasses.asdict(_tiny(tmp_path, bank, exp_name="sig")).items()
+        if v != getattr(rh.Args(), k)
+        for w in common.flag_text(k, v).split()
+    ]
     with pytest.raises(SystemExit) as e:
         rh.main(argv)
     monkeypatch.undo()
     (run,) = [os.path.join(tmp_path, d) for d in os.listdir(tmp_path) if d.startswith("jaco__sig__1__")]
     err = [line.split("\r")[-1] for line in capsys.readouterr().err.splitlines()]
-    assert e.value.code == 130 and sum(line.startswith("SIGINT: the run stops after the iteration in flight") for line in err) == 1
-    assert err[-1] == f"rhpo_mjx.py: stopped by SIGINT at iteration 3, with its checkpoint; continue with: python rhpo_mjx.py --resume {run}"
+    assert (
+        e.value.code == 130
+        and sum(line.startswith("SIGINT: the run stops after the iteration in flight") for line in err) == 1
+    )
+    assert (
+        err[-1]
+        == f"rhpo_mjx.py: stopped by SIGINT at iteration 3, with its checkpoint; continue with: python rhpo_mjx.py --resume {run}"
+    )
     (a, host_a), _ = _final_state(alone)
     every_step = [t for t, v in read_scalars(alone).items() if v["steps"] == [8, 16, 24, 32]]
     assert "charts/episodes" in every_step
@@ -422,15 +507,20 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(al
 
 def test_flags_a_run_ignores_are_named(tmp_path, capsys, monkeypatch):
     assert rh.ignored(rh.Args(phase="none", bank="runs/x", num_skills=3)) == [
-        "--bank runs/x is ignored: --phase none uses no skills", "--num-skills 3 is ignored: --phase none uses no skills"]
+        "--bank runs/x is ignored: --phase none uses no skills",
+        "--num-skills 3 is ignored: --phase none uses no skills",
+    ]
     assert rh.ignored(rh.Args(phase="early", mid=(1, 2), replay_size=500)) == [
         "--mid 1 2 is ignored: --phase early draws from --early",
-        "--learning-starts 1000 exceeds --replay-size 500: the learner starts once the replay is full"]
+        "--learning-starts 1000 exceeds --replay-size 500: the learner starts once the replay is full",
+    ]
     assert rh.ignored(rh.Args(bank="runs/x")) == []
     # on the command line, before anything is built (here the env, which does not exist)
     with pytest.raises(SystemExit, match="unknown env 'op4'"):
         rh.main(["--phase", "none", "--bank", "runs/x", "--env", "op4", "--run-root", str(tmp_path)])
-    assert capsys.readouterr().err.splitlines()[0] == "rhpo_mjx.py: --bank runs/x is ignored: --phase none uses no skills"
+    assert (
+        capsys.readouterr().err.splitlines()[0] == "rhpo_mjx.py: --bank runs/x is ignored: --phase none uses no skills"
+    )
     # a resume's checks answer before anything is built
     monkeypatch.setattr(rh, "get_learner", lambda *a: pytest.fail("built before the resume checks"))
     run = tmp_path / "no_checkpoint"

@@ -125,8 +125,16 @@ def test_sacq_table_learns_the_useful_intention():
 # -- per-intention critics -------------------------------------------------------------------------
 def test_each_q_head_learns_its_own_reward():
     args = sx.Args(
-        discount=0.5, traj_len=4, batch_size=8, num_action_samples=4, target_update_period=10,
-        policy_torso=(32,), policy_head=16, critic_torso=(64, 64), critic_head=32, critic_lr=1e-3,
+        discount=0.5,
+        traj_len=4,
+        batch_size=8,
+        num_action_samples=4,
+        target_update_period=10,
+        policy_torso=(32,),
+        policy_head=16,
+        critic_torso=(64, 64),
+        critic_head=32,
+        critic_lr=1e-3,
     )
     spec = _spec(n_intentions=3)
     bounds = (-np.ones(3, np.float32), np.ones(3, np.float32))
@@ -138,11 +146,17 @@ def test_each_q_head_learns_its_own_reward():
     reward = jnp.stack([jnp.zeros((b, t)), jnp.ones((b, t)), jax.random.uniform(k[2], (b, t))], axis=-1)
     replay = {
         "data": {
-            "obs": obs[:, :-1], "next_obs": obs[:, 1:], "action": action, "reward": reward,
-            "terminal": jnp.zeros((b, t)), "done": jnp.zeros((b, t)),
-            "logp_mu": sx.gaussian_log_prob(action, 0.0, 0.5), "intention": jnp.zeros((b, t), jnp.int32),
+            "obs": obs[:, :-1],
+            "next_obs": obs[:, 1:],
+            "action": action,
+            "reward": reward,
+            "terminal": jnp.zeros((b, t)),
+            "done": jnp.zeros((b, t)),
+            "logp_mu": sx.gaussian_log_prob(action, 0.0, 0.5),
+            "intention": jnp.zeros((b, t), jnp.int32),
         },
-        "pos": jnp.zeros((), jnp.int32), "size": jnp.asarray(b, jnp.int32),
+        "pos": jnp.zeros((), jnp.int32),
+        "size": jnp.asarray(b, jnp.int32),
     }
 
     @jax.jit
@@ -165,11 +179,28 @@ def test_each_q_head_learns_its_own_reward():
 # -- JACO smoke run and resume ---------------------------------------------------------------------
 def _tiny(tmp_path, **kw):
     base = dict(
-        env="jaco", task="lift_red", aux=("reach_red", "move_red"), run_root=str(tmp_path),
-        num_envs=2, traj_len=5, episode_length=10, replay_size=16, batch_size=2,
-        learner_steps=2, learning_starts=4, total_env_steps=40, schedule_period=5, eval_rollouts=2,
-        eval_every=20, checkpoint_every=1, policy_torso=(16,), policy_head=8, critic_torso=(16,),
-        critic_head=8, num_action_samples=3, target_update_period=3,
+        env="jaco",
+        task="lift_red",
+        aux=("reach_red", "move_red"),
+        run_root=str(tmp_path),
+        num_envs=2,
+        traj_len=5,
+        episode_length=10,
+        replay_size=16,
+        batch_size=2,
+        learner_steps=2,
+        learning_starts=4,
+        total_env_steps=40,
+        schedule_period=5,
+        eval_rollouts=2,
+        eval_every=20,
+        checkpoint_every=1,
+        policy_torso=(16,),
+        policy_head=8,
+        critic_torso=(16,),
+        critic_head=8,
+        num_action_samples=3,
+        target_update_period=3,
     )
     base.update(kw)
     return sx.Args(**base)
@@ -234,7 +265,9 @@ def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full
     capsys.readouterr()
     sx.main(["--resume", first])  # --total-env-steps 20 is the run's: 2 iterations, both done
     assert "K=2 learner steps per seed and iteration, 2 iterations" in capsys.readouterr().err
-    assert sx.parse_args(["--resume", first, "--checkpoint-every", "100"]).checkpoint_every == 100  # given, at its default
+    assert (
+        sx.parse_args(["--resume", first, "--checkpoint-every", "100"]).checkpoint_every == 100
+    )  # given, at its default
     resumed = sx.train(sx.parse_args(["--resume", first, "--total-env-steps", "40"]))
     assert resumed == first
     a, meta_a = _state(alone)
@@ -249,8 +282,10 @@ def test_resume_equals_uninterrupted_and_seed_one_of_two_equals_its_own_run(full
     # three runs of one config, a resume among them: the iteration compiled once
     assert common.run.compiled_count(sx.get_learner(dataclasses.replace(args, num_seeds=1))[1].iteration) == 1
     # a damaged checkpoint is refused with one line that says so
-    path = max(glob.glob(os.path.join(resumed, "checkpoints", "4", "state", "**", "d", "*"), recursive=True),
-               key=os.path.getsize)
+    path = max(
+        glob.glob(os.path.join(resumed, "checkpoints", "4", "state", "**", "d", "*"), recursive=True),
+        key=os.path.getsize,
+    )
     with open(path, "r+b") as f:
         f.truncate(os.path.getsize(path) // 2)
     with pytest.raises(SystemExit, match="is damaged") as e:
@@ -279,16 +314,26 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(tm
 
     monkeypatch.setattr(common.run, "save_checkpoint", save_then_copy)
     monkeypatch.setattr(common.run, "checkpoint_due", due_then_signal)
-    argv = [w for k, v in dataclasses.asdict(_tiny(tmp_path, exp_name="sig")).items()
-            if v != getattr(sx.Args(), k) for w in common.flag_text(k, v).split()]
+    argv = [
+        w
+        for k, v in dataclasses.asdict(_tiny(tmp_path, exp_name="sig")).items()
+        if v != getattr(sx.Args(), k)
+        for w in common.flag_text(k, v).split()
+    ]
     capsys.readouterr()
     with pytest.raises(SystemExit) as e:
         sx.main(argv)
     monkeypatch.undo()
     (run,) = glob.glob(os.path.join(tmp_path, "jaco__sig__1__*"))
     err = [line.split("\r")[-1] for line in capsys.readouterr().err.splitlines()]
-    assert e.value.code == 143 and sum(line.startswith("SIGTERM: the run stops after the iteration in flight") for line in err) == 1
-    assert err[-1] == f"sacx_mjx.py: stopped by SIGTERM at iteration 3, with its checkpoint; continue with: python sacx_mjx.py --resume {run}"
+    assert (
+        e.value.code == 143
+        and sum(line.startswith("SIGTERM: the run stops after the iteration in flight") for line in err) == 1
+    )
+    assert (
+        err[-1]
+        == f"sacx_mjx.py: stopped by SIGTERM at iteration 3, with its checkpoint; continue with: python sacx_mjx.py --resume {run}"
+    )
     a, _ = _state(alone)
     every_step = [t for t, v in read_scalars(alone).items() if v["steps"] == [10, 20, 30, 40]]
     assert "perf/env_steps_per_s" in every_step
@@ -305,23 +350,31 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(tm
 def test_flags_a_run_ignores_are_named_and_a_small_replay_still_learns():
     assert sx.ignored(sx.Args(sacq_temperature=2.0, learner_steps=8, samples_per_insert=4.0)) == [
         "--sacq-temperature 2.0 is ignored: --schedule sacu draws intentions uniformly",
-        "--samples-per-insert 4.0 is ignored: --learner-steps 8 sets the learner steps"]
+        "--samples-per-insert 4.0 is ignored: --learner-steps 8 sets the learner steps",
+    ]
     assert sx.ignored(sx.Args(schedule="sacq", sacq_temperature=2.0)) == []
     small = sx.Args(num_envs=2, replay_size=16, batch_size=2, learning_starts=1000)
-    assert sx.ignored(small) == ["--learning-starts 1000 exceeds --replay-size 16: the learner starts once the replay "
-                                 "is full"]
+    assert sx.ignored(small) == [
+        "--learning-starts 1000 exceeds --replay-size 16: the learner starts once the replay is full"
+    ]
     assert [sx.learns(small, it) for it in range(9)] == [False] * 7 + [True] * 2  # full after 8 collects of 2
-    assert [sx.learns(sx.Args(num_envs=2, batch_size=2, learning_starts=4), it) for it in range(3)] == [False, True, True]
+    assert [sx.learns(sx.Args(num_envs=2, batch_size=2, learning_starts=4), it) for it in range(3)] == [
+        False,
+        True,
+        True,
+    ]
 
 
 def test_bad_input_is_one_line_before_a_run_dir_is_made(tmp_path):
-    for argv, match in [(["--checkpoint-every", "-1"], r"--checkpoint-every must be >= 0, got -1"),
-                        (["--checkpoint-every-s", "-1"], r"--checkpoint-every-s must be >= 0, got -1.0"),
-                        (["--num-envs", "0"], "--num-envs must be positive, got 0"),
-                        (["--batch-size", "0"], "--batch-size must be positive, got 0"),
-                        (["--task", "nonexistent_task"], r"unknown task\(s\) \['nonexistent_task'\] for env 'jaco'"),
-                        (["--aux", "bogus"], r"unknown task\(s\) \['bogus'\]"),
-                        (["--env", "foo"], "unknown env 'foo'")]:
+    for argv, match in [
+        (["--checkpoint-every", "-1"], r"--checkpoint-every must be >= 0, got -1"),
+        (["--checkpoint-every-s", "-1"], r"--checkpoint-every-s must be >= 0, got -1.0"),
+        (["--num-envs", "0"], "--num-envs must be positive, got 0"),
+        (["--batch-size", "0"], "--batch-size must be positive, got 0"),
+        (["--task", "nonexistent_task"], r"unknown task\(s\) \['nonexistent_task'\] for env 'jaco'"),
+        (["--aux", "bogus"], r"unknown task\(s\) \['bogus'\]"),
+        (["--env", "foo"], "unknown env 'foo'"),
+    ]:
         with pytest.raises(SystemExit, match=match) as e:
             sx.main([*argv, "--run-root", str(tmp_path)])
         assert str(e.value).startswith("sacx_mjx.py: error: ") and "\n" not in str(e.value)
@@ -337,15 +390,20 @@ def test_resume_of_a_run_without_a_checkpoint_says_what_happened(tmp_path, monke
         sx.main(["--resume", str(tmp_path / "elsewhere")])
     with open(tmp_path / "config.json", "w") as f:  # a run of an older version: its config has no stamp
         json.dump({k: v for k, v in dataclasses.asdict(sx.Args()).items() if k != "resume"}, f)
-    with pytest.raises(SystemExit, match="config.json was written by an older version of selmo-mjx, which this one "
-                                         "does not continue: start a new run") as e:
+    with pytest.raises(
+        SystemExit,
+        match="config.json was written by an older version of selmo-mjx, which this one "
+        "does not continue: start a new run",
+    ) as e:
         sx.main(["--resume", str(tmp_path)])
     assert "\n" not in str(e.value)
 
 
 def test_bad_seed_counts_refused_before_a_run_dir_is_made(tmp_path):
-    for argv, match in [(["--num-seeds", "0"], "--num-seeds must be positive"),
-                        (["--num-seeds", "2", "--track"], "use --num-seeds 1 with --track")]:
+    for argv, match in [
+        (["--num-seeds", "0"], "--num-seeds must be positive"),
+        (["--num-seeds", "2", "--track"], "use --num-seeds 1 with --track"),
+    ]:
         with pytest.raises(SystemExit, match=match):
             sx.main(["--run-root", str(tmp_path), *argv])
     assert os.listdir(tmp_path) == []

@@ -28,9 +28,21 @@ from benchmarks.tb_scalars import read_scalars
 import selmo_mjx as S
 from same_seed import assert_same_seed
 
-TINY = dict(env="op3", episode_length=20, num_envs=4, traj_len=10, model_replay_size=64, policy_replay_size=64,
-            batch_size=8, samples_per_insert=4.0, snapshot_every_episodes=5, checkpoint_every=2,
-            evaluate_at_end=False, eval_every_snapshots=0, eval_rollouts=2)
+TINY = dict(
+    env="op3",
+    episode_length=20,
+    num_envs=4,
+    traj_len=10,
+    model_replay_size=64,
+    policy_replay_size=64,
+    batch_size=8,
+    samples_per_insert=4.0,
+    snapshot_every_episodes=5,
+    checkpoint_every=2,
+    evaluate_at_end=False,
+    eval_every_snapshots=0,
+    eval_rollouts=2,
+)
 
 
 def tiny_args(tmp_path, **kw):
@@ -39,7 +51,9 @@ def tiny_args(tmp_path, **kw):
 
 def tiny_argv(tmp_path, **kw):
     """The command line of `tiny_args(tmp_path, **kw)`."""
-    return [word for k, v in {**TINY, "run_root": str(tmp_path), **kw}.items() for word in common.flag_text(k, v).split()]
+    return [
+        word for k, v in {**TINY, "run_root": str(tmp_path), **kw}.items() for word in common.flag_text(k, v).split()
+    ]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -65,7 +79,9 @@ def test_e_step_weights_and_temperature_dual_by_hand():
     assert kl > 0.1  # so a small epsilon must raise the temperature ...
     for epsilon, direction in [(0.01, +1), (2.0, -1)]:  # ... and a large one lower it
         params = S.Duals(jnp.array([log_temp]), jnp.zeros(2), jnp.zeros(2), jnp.zeros(1))
-        g = jax.grad(lambda d: S.e_step_weights_and_temperature_loss(jnp.asarray(q), epsilon, S.dual_value(d.log_temperature))[1])(params)
+        g = jax.grad(
+            lambda d: S.e_step_weights_and_temperature_loss(jnp.asarray(q), epsilon, S.dual_value(d.log_temperature))[1]
+        )(params)
         new = params.log_temperature - 0.1 * g.log_temperature
         assert np.sign(float(new[0] - log_temp)) == direction
 
@@ -87,7 +103,11 @@ def test_mpo_loss_kl_duals_and_policy_gradient():
     g = jax.grad(lambda du: S.mpo_loss(du, t_mean + 1.0, t_std, t_mean, t_std, actions, q, args)[0])(duals)
     assert np.all(np.asarray(g.log_alpha_mean) < 0)
     # The M-step moves the mean towards the high-Q actions.
-    g_mean = jax.grad(lambda m: S.mpo_loss(duals._replace(log_alpha_mean=jnp.full((d,), -18.0)), m, t_std, t_mean, t_std, actions, q, args)[0])(t_mean)
+    g_mean = jax.grad(
+        lambda m: S.mpo_loss(
+            duals._replace(log_alpha_mean=jnp.full((d,), -18.0)), m, t_std, t_mean, t_std, actions, q, args
+        )[0]
+    )(t_mean)
     assert float(jnp.sum(-g_mean * (1.0 - t_mean))) > 0
 
 
@@ -232,10 +252,14 @@ def test_curiosity_reward_by_hand():
     np.testing.assert_allclose(S.curiosity_reward(jnp.asarray(sq), 10.0), np.tanh(10 * sq.mean(-1)), rtol=1e-6)
     np.testing.assert_allclose(S.curiosity_reward(jnp.asarray(sq), 10.0, False), np.tanh(10 * sq.sum(-1)), rtol=1e-6)
     # On normalised states: bounds (0, 4) map 3 -> 0.5.
-    np.testing.assert_allclose(S.normalize_obs(jnp.array([3.0, -9.0, 9.0]), jnp.zeros(3), jnp.full(3, 4.0)), [0.5, -1, 1])
+    np.testing.assert_allclose(
+        S.normalize_obs(jnp.array([3.0, -9.0, 9.0]), jnp.zeros(3), jnp.full(3, 4.0)), [0.5, -1, 1]
+    )
     # --reward-exclude: the mean runs over the kept dimensions only.
     w = jnp.array([1.0, 0.0, 1.0])
-    np.testing.assert_allclose(S.curiosity_reward(jnp.asarray(sq), 10.0, True, w), np.tanh(10 * sq[:, [0, 2]].mean(-1)), rtol=1e-6)
+    np.testing.assert_allclose(
+        S.curiosity_reward(jnp.asarray(sq), 10.0, True, w), np.tanh(10 * sq[:, [0, 2]].mean(-1)), rtol=1e-6
+    )
 
 
 def test_curiosity_group_shares_sum_to_one_and_follow_a_planted_error():
@@ -372,7 +396,9 @@ def test_random_replacement_keeps_size_and_new_items():
     np.testing.assert_array_equal(np.asarray(rep.count)[held < 100], 5)
     for k in range(5):  # full: the size stays, every insert lands
         rep = S.replay_insert_random(rep, _items(range(200 + 10 * k, 204 + 10 * k)), jax.random.PRNGKey(2 + k))
-        assert int(rep.size) == 10 and set(range(200 + 10 * k, 204 + 10 * k)) <= set(np.asarray(rep.data["x"][:, 0]).tolist())
+        assert int(rep.size) == 10 and set(range(200 + 10 * k, 204 + 10 * k)) <= set(
+            np.asarray(rep.data["x"][:, 0]).tolist()
+        )
 
 
 def test_fifo_evicts_the_oldest():
@@ -446,10 +472,16 @@ def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
     ts2, (ok, _) = step(ts, jax.random.PRNGKey(5))
     assert bool(ok)
     ptr = int(ts.policy_replay.ptr)
-    new = {k: v[ptr:ptr + args.batch_size] for k, v in ts2.policy_replay.data.items()}
+    new = {k: v[ptr : ptr + args.batch_size] for k, v in ts2.policy_replay.data.items()}
     low, high = env.observation_bounds
-    sq = S.world_model_errors(before, S.WorldModel(env.observation_size), S.normalize_obs(new["obs"], low, high), new["action"],
-                              S.normalize_obs(new["next_obs"], low, high), True)
+    sq = S.world_model_errors(
+        before,
+        S.WorldModel(env.observation_size),
+        S.normalize_obs(new["obs"], low, high),
+        new["action"],
+        S.normalize_obs(new["next_obs"], low, high),
+        True,
+    )
     np.testing.assert_allclose(new["reward"], np.tanh(10.0 * np.asarray(sq).mean(-1)), rtol=1e-5, atol=1e-6)
     assert not np.allclose(jax.tree.leaves(ts2.model_params)[0], jax.tree.leaves(before)[0])
     # The running error mean: two model steps so far, so this batch enters the exact mean with 1/3.
@@ -458,7 +490,7 @@ def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
     # --normalize-reward-dims labels the same batch with each dimension weighed by reward_dim_scale.
     norm_learner = S.make_learner(dataclasses.replace(args, normalize_reward_dims=True), env)
     ts3, _ = jax.jit(norm_learner.model_step)(ts, jax.random.PRNGKey(5))
-    labels = ts3.policy_replay.data["reward"][ptr:ptr + args.batch_size]
+    labels = ts3.policy_replay.data["reward"][ptr : ptr + args.batch_size]
     scale = S.reward_dim_scale(ts2.err_mean, jnp.ones(env.observation_size), args.reward_norm_floor)
     np.testing.assert_allclose(labels, np.tanh(10.0 * np.asarray(sq * scale).mean(-1)), rtol=1e-5, atol=1e-6)
     assert not np.allclose(labels, new["reward"])
@@ -471,8 +503,10 @@ def test_learner_waits_when_starved_and_labels_with_the_current_model(tiny):
         before = jax.tree.map(jnp.copy, ts._replace(policy_steps=jnp.asarray(start, ts.policy_steps.dtype)))
         after, m = run(jax.tree.map(jnp.copy, before))
         assert float(m["perf/policy_updates"]) == 2 and int(after.policy_steps) == start + 2
-        for online, target, old_target in ((after.policy_params, after.target_policy_params, before.target_policy_params),
-                                           (after.critic_params, after.target_critic_params, before.target_critic_params)):
+        for online, target, old_target in (
+            (after.policy_params, after.target_policy_params, before.target_policy_params),
+            (after.critic_params, after.target_critic_params, before.target_critic_params),
+        ):
             expected = online if start + 2 == period else old_target
             jax.tree.map(np.testing.assert_array_equal, target, expected)
             assert not np.array_equal(jax.tree.leaves(online)[0], jax.tree.leaves(old_target)[0])
@@ -492,8 +526,10 @@ def runs(tiny, tmp_path_factory):
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         full = S.train(tiny_args(tmp_path, exp_name="full", max_iterations=4, eval_every_snapshots=2))
     # The part checkpoints by wall time only (every iteration here): 1, then 2 at its end.
-    part = S.train(tiny_args(tmp_path, exp_name="part", max_iterations=2, checkpoint_every=0, checkpoint_every_s=1e-9),
-                   progress=False)
+    part = S.train(
+        tiny_args(tmp_path, exp_name="part", max_iterations=2, checkpoint_every=0, checkpoint_every_s=1e-9),
+        progress=False,
+    )
     assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == ["1", "2"]
     S.train(S.parse_args(["--resume", part, "--max-iterations", "4"]), progress=False)
     return full, part, out.getvalue() + err.getvalue()
@@ -505,10 +541,20 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
 
     # Smoke: checkpoint, TensorBoard scalars, a bank whose snapshots run under vmap.
     tags = set(read_scalars(full))
-    for tag in ("losses/model_loss", "losses/critic_loss", "curiosity/reward_mean", "mpo/temperature",
-                "charts/episodes", "charts/episode_length", "perf/env_steps_per_s",
-                "perf/model_updates_per_s", "perf/policy_updates_per_s",
-                "task/walk_forward_return", "task/walk_backward_return", "timeline/walk_forward_return"):
+    for tag in (
+        "losses/model_loss",
+        "losses/critic_loss",
+        "curiosity/reward_mean",
+        "mpo/temperature",
+        "charts/episodes",
+        "charts/episode_length",
+        "perf/env_steps_per_s",
+        "perf/model_updates_per_s",
+        "perf/policy_updates_per_s",
+        "task/walk_forward_return",
+        "task/walk_backward_return",
+        "timeline/walk_forward_return",
+    ):
         assert tag in tags, tag
     bank = common.load_bank(os.path.join(full, "bank"), expected_env="op3")
     assert len(bank) >= 2 and bank.episodes[0] == 0 and np.all(np.diff(bank.episodes) > 0)
@@ -541,11 +587,15 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
     assert os.path.getsize(os.path.join(full, common.TIMELINE_PNG)) > 0
     behaviour = common.read_behaviour_csv(os.path.join(full, common.BEHAVIOUR_CSV))  # from the same rollouts
     np.testing.assert_array_equal(behaviour.episodes, bank.episodes)
-    assert behaviour.descriptors.shape == (len(bank), 60) and os.path.getsize(os.path.join(full, common.BEHAVIOUR_MAP_PNG)) > 0
+    assert (
+        behaviour.descriptors.shape == (len(bank), 60)
+        and os.path.getsize(os.path.join(full, common.BEHAVIOUR_MAP_PNG)) > 0
+    )
 
     # A damaged checkpoint is refused with one clear line (and through the CLI as SystemExit).
-    data_files = sorted(glob.glob(os.path.join(part, "checkpoints", "4", "state", "**", "d", "*"), recursive=True),
-                        key=os.path.getsize)
+    data_files = sorted(
+        glob.glob(os.path.join(part, "checkpoints", "4", "state", "**", "d", "*"), recursive=True), key=os.path.getsize
+    )
     with open(data_files[-1], "r+b") as f:
         f.truncate(os.path.getsize(data_files[-1]) // 2)
     with pytest.raises(common.CheckpointError, match="is damaged"):
@@ -573,8 +623,13 @@ def test_seed_one_of_two_learns_as_it_alone_and_each_seed_resumes_alone(tiny, ru
     assert drop(host_c) == drop(host_a) and host_c["iteration"] == 4
     assert_same_seed(a, c, skip_floats_under=learner_floats, rtol=1e-3)
     for field in ("qpos", "qvel"):
-        np.testing.assert_allclose(getattr(c.env_state.pipeline_state, field), getattr(a.env_state.pipeline_state, field),
-                                   rtol=1e-3, atol=1e-5, err_msg=field)
+        np.testing.assert_allclose(
+            getattr(c.env_state.pipeline_state, field),
+            getattr(a.env_state.pipeline_state, field),
+            rtol=1e-3,
+            atol=1e-5,
+            err_msg=field,
+        )
     assert not np.allclose(np.asarray(d.model_replay.data["action"]), np.asarray(c.model_replay.data["action"]))
     bank_a, bank_c = (common.load_bank(os.path.join(r, "bank")) for r in (full, pair))
     np.testing.assert_array_equal(bank_c.episodes, bank_a.episodes)
@@ -593,8 +648,19 @@ def test_evaluate_films_a_snapshot(tiny, runs, offscreen_gl):
 
     args, _, _ = tiny
     full, _, _ = runs
-    S.main(["--evaluate", full, "--eval-rollouts", "2", "--eval-snapshot-chunk", "1", "--capture-video",
-            "--video-at-episodes", "0"])
+    S.main(
+        [
+            "--evaluate",
+            full,
+            "--eval-rollouts",
+            "2",
+            "--eval-snapshot-chunk",
+            "1",
+            "--capture-video",
+            "--video-at-episodes",
+            "0",
+        ]
+    )
     frames = iio.imread(os.path.join(full, "videos", "snapshot_0000_episode_0.mp4"))
     assert frames.ndim == 4 and 2 <= frames.shape[0] <= args.episode_length + 1
 
@@ -653,8 +719,11 @@ def test_resume_of_a_run_without_a_checkpoint_says_what_happened(runs, tmp_path)
     run.mkdir()
     shutil.copy(os.path.join(full, "config.json"), run)  # what a run killed before its first checkpoint has
     for stage in ("no folder", "an unfinished save"):
-        with pytest.raises(SystemExit, match="holds no complete checkpoint: the run stopped before it wrote its first "
-                                             "one .* run the selmo_mjx.py command again without --resume"):
+        with pytest.raises(
+            SystemExit,
+            match="holds no complete checkpoint: the run stopped before it wrote its first "
+            "one .* run the selmo_mjx.py command again without --resume",
+        ):
             S.main(["--resume", str(run)])
         (run / "checkpoints" / "2.orbax-checkpoint-tmp-1").mkdir(parents=True, exist_ok=True)
 
@@ -665,20 +734,28 @@ def test_damaged_checkpoint_is_one_line_and_nothing_else(runs, tmp_path):
     full, _, _ = runs
     run = str(tmp_path / "run")
     shutil.copytree(full, run)
-    data = max(glob.glob(os.path.join(run, "checkpoints", "4", "state", "**", "d", "*"), recursive=True),
-               key=os.path.getsize)
+    data = max(
+        glob.glob(os.path.join(run, "checkpoints", "4", "state", "**", "d", "*"), recursive=True), key=os.path.getsize
+    )
     os.truncate(data, 0)
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    r = subprocess.run([sys.executable, os.path.join(repo, "selmo_mjx.py"), "--resume", run], cwd=repo,
-                       capture_output=True, text=True, timeout=900)
+    r = subprocess.run(
+        [sys.executable, os.path.join(repo, "selmo_mjx.py"), "--resume", run],
+        cwd=repo,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert r.returncode == 1 and r.stdout == "", (r.stdout, r.stderr[-3000:])
     lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"selmo_mjx.py: error: checkpoint {run}/checkpoints/4 is damaged ("), \
-        r.stderr[-3000:]
+    assert len(lines) == 1 and lines[0].startswith(
+        f"selmo_mjx.py: error: checkpoint {run}/checkpoints/4 is damaged ("
+    ), r.stderr[-3000:]
 
 
-def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(tiny, runs, tmp_path, monkeypatch,
-                                                                                capsys):
+def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(
+    tiny, runs, tmp_path, monkeypatch, capsys
+):
     """SIGTERM in iteration 3 (a cluster's preemption): the run finishes that iteration, writes its
     checkpoint, prints one line and exits with 143; resumed, it ends bit-exactly where the run
     without a stop ends. A copy of the run directory taken right after the checkpoint of iteration
@@ -708,10 +785,14 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(ti
     (run,) = glob.glob(os.path.join(tmp_path, "op3__signalled__1__*"))
     err = [line.split("\r")[-1] for line in capsys.readouterr().err.splitlines()]  # what the progress bar left
     notices = [line for line in err if line.startswith("SIGTERM")]
-    assert len(notices) == 1 and notices[0].startswith("SIGTERM: the run stops after the iteration in flight (one takes ")
+    assert len(notices) == 1 and notices[0].startswith(
+        "SIGTERM: the run stops after the iteration in flight (one takes "
+    )
     assert notices[0].endswith(" here) and writes a checkpoint; Ctrl-C again exits now, without one"), notices
-    assert err[-1] == (f"selmo_mjx.py: stopped by SIGTERM at iteration 3, with its checkpoint; continue with: "
-                       f"python selmo_mjx.py --resume {run}")
+    assert err[-1] == (
+        f"selmo_mjx.py: stopped by SIGTERM at iteration 3, with its checkpoint; continue with: "
+        f"python selmo_mjx.py --resume {run}"
+    )
     assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["2", "3"]
 
     ts_full, meta_full = _final_state(full, learner)
@@ -724,20 +805,29 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(ti
         assert meta["iteration"] == 4 and meta["episodes"] == meta_full["episodes"]
         for a, b in zip(jax.tree.leaves(ts_full), jax.tree.leaves(ts)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-        np.testing.assert_array_equal(common.load_bank(os.path.join(d, "bank")).episodes,
-                                      common.load_bank(os.path.join(full, "bank")).episodes)
+        np.testing.assert_array_equal(
+            common.load_bank(os.path.join(d, "bank")).episodes, common.load_bank(os.path.join(full, "bank")).episodes
+        )
         curves = read_scalars(d)
         assert {t: curves[t]["steps"] for t in every_iteration} == {t: [1, 2, 3, 4] for t in every_iteration}, d
     # --max-iterations 4, given to neither resume, held: a resume at it has nothing to do
     S.train(S.parse_args(["--resume", run]), progress=False)
-    assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["3", "4"] and _final_state(run, learner)[1]["iteration"] == 4
+    assert (
+        sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["3", "4"]
+        and _final_state(run, learner)[1]["iteration"] == 4
+    )
 
 
 def test_resume_keeps_the_flags_not_given_and_takes_those_given(runs, capsys):
     """`part` started with --max-iterations 2 and was resumed with --max-iterations 4."""
     _, part, _ = runs
     args = S.parse_args(["--resume", part])
-    assert (args.max_iterations, args.total_episodes, args.checkpoint_every, args.evaluate_at_end) == (4, 100_000, 0, False)
+    assert (args.max_iterations, args.total_episodes, args.checkpoint_every, args.evaluate_at_end) == (
+        4,
+        100_000,
+        0,
+        False,
+    )
     args = S.parse_args(["--resume", part, "--max-iterations", "0", "--evaluate-at-end", "--total-episodes", "600"])
     assert (args.max_iterations, args.evaluate_at_end, args.total_episodes) == (0, True, 600)  # defaults, given
     assert capsys.readouterr().err == ""
@@ -747,7 +837,8 @@ def test_resume_keeps_the_flags_not_given_and_takes_those_given(runs, capsys):
         f"selmo_mjx.py: --num-envs 8 is ignored: {part} continues with its own --num-envs 4 (--resume in --help lists "
         "the flags a resume may change)",
         f"selmo_mjx.py: --no-stagger-episodes is ignored: {part} continues with its own --stagger-episodes (--resume in "
-        "--help lists the flags a resume may change)"]
+        "--help lists the flags a resume may change)",
+    ]
     line = S.cpu_expectation(S.Args(max_iterations=3), 200)
     assert "this run needs up to 3 iterations" in line, line
     assert "needs up to 1 iterations" in S.cpu_expectation(S.Args(max_iterations=3), 200, iterations_done=2)
@@ -760,9 +851,13 @@ def test_a_full_disk_is_one_line_and_keeps_what_was_written(tiny, tmp_path, monk
     (run,) = glob.glob(os.path.join(tmp_path, "op3__selmo__1__*"))
     msg = str(e.value)
     assert msg.startswith("selmo_mjx.py: error: No space left on device for a checkpoint of ") and "\n" not in msg, msg
-    assert msg.endswith(f"({run}/checkpoints/1): free space on that disk; a run continues from its last checkpoint "
-                        "with --resume RUN (the checkpoints written so far are intact)"), msg
-    assert not os.path.exists(os.path.join(run, "checkpoints")) and len(common.load_bank(os.path.join(run, "bank"))) == 1
+    assert msg.endswith(
+        f"({run}/checkpoints/1): free space on that disk; a run continues from its last checkpoint "
+        "with --resume RUN (the checkpoints written so far are intact)"
+    ), msg
+    assert (
+        not os.path.exists(os.path.join(run, "checkpoints")) and len(common.load_bank(os.path.join(run, "bank"))) == 1
+    )
     assert "Traceback" not in capsys.readouterr().err
 
 
@@ -776,14 +871,24 @@ def test_resume_checks_answer_before_anything_is_built(runs, tmp_path, monkeypat
         S.main(["--resume", str(run)])
     stamp = f'"written_by": "selmo_mjx.py", "config_version": {common.CONFIG_VERSION}'
     rhpo = "{" + stamp.replace("selmo", "rhpo") + ', "phase": "mid"}'  # another script's config
-    for name, text, match in [("list", "[]", r"config.json is damaged \(a JSON list, not the run's flags\)"),
-                              ("cut", '{"env": "op3", "num_en', r"config.json is damaged \(JSONDecodeError: "),
-                              ("type", f'{{{stamp}, "num_envs": "four"}}', r"config.json is damaged: num_envs is 'four', "
-                                                                          r"not of type int"),
-                              ("old", '{"env": "op3", "num_envs": 4}', r"config.json was written by an older version of "
-                                                                       r"selmo-mjx, which this one does not continue: "
-                                                                       r"start a new run"),
-                              ("rhpo", rhpo, r"config.json was written by rhpo_mjx.py, not selmo_mjx.py")]:
+    for name, text, match in [
+        ("list", "[]", r"config.json is damaged \(a JSON list, not the run's flags\)"),
+        ("cut", '{"env": "op3", "num_en', r"config.json is damaged \(JSONDecodeError: "),
+        (
+            "type",
+            f'{{{stamp}, "num_envs": "four"}}',
+            r"config.json is damaged: num_envs is 'four', "
+            r"not of type int",
+        ),
+        (
+            "old",
+            '{"env": "op3", "num_envs": 4}',
+            r"config.json was written by an older version of "
+            r"selmo-mjx, which this one does not continue: "
+            r"start a new run",
+        ),
+        ("rhpo", rhpo, r"config.json was written by rhpo_mjx.py, not selmo_mjx.py"),
+    ]:
         run = tmp_path / name
         run.mkdir()
         (run / "config.json").write_text(text)
@@ -791,8 +896,14 @@ def test_resume_checks_answer_before_anything_is_built(runs, tmp_path, monkeypat
             S.main(["--resume", str(run)])
         assert "\n" not in str(e.value) and os.listdir(run) == ["config.json"]
     # a bank that a kill damaged: its manifest gone, or shorter than the checkpoint's count
-    for damage, match in [("missing", r"\(manifest.json missing\)"), ("short", r"\(manifest.json lists 2 snapshots, "
-                                                                                r"the checkpoint \d+\)")]:
+    for damage, match in [
+        ("missing", r"\(manifest.json missing\)"),
+        (
+            "short",
+            r"\(manifest.json lists 2 snapshots, "
+            r"the checkpoint \d+\)",
+        ),
+    ]:
         run = str(tmp_path / damage)
         shutil.copytree(full, run)
         manifest = os.path.join(run, "bank", "manifest.json")
@@ -846,7 +957,9 @@ def test_bank_round_trip_refusals_and_export(tmp_path):
     np.testing.assert_array_equal(ex.episodes, [0, 300, 600])
     for a, b in zip(jax.tree.leaves(ex.params), jax.tree.leaves(bank.params)):
         np.testing.assert_array_equal(a, b[::3])
-    np.testing.assert_array_equal(common.export_bank(path, str(tmp_path / "mid"), episode_range=(150, 450)).episodes, [200, 300, 400])
+    np.testing.assert_array_equal(
+        common.export_bank(path, str(tmp_path / "mid"), episode_range=(150, 450)).episodes, [200, 300, 400]
+    )
     np.testing.assert_array_equal(common.export_bank(path, str(tmp_path / "pick"), indices=[6, 1]).episodes, [600, 100])
     assert common.load_bank(str(tmp_path / "pick")).meta["source_indices"] == [6, 1]
     with pytest.raises(common.BankError, match="empty"):
@@ -895,7 +1008,8 @@ def test_bad_input_is_one_clear_line(tmp_path):
         S.main(["--reward-exclude", "touch", "--run-root", str(tmp_path)])
     assert os.listdir(tmp_path) == []  # every refusal came before a run directory was made
     assert S.parse_env_config(["wide_observation_bounds=true", "sim_dt=0.005", "name=x"]) == dict(
-        wide_observation_bounds=True, sim_dt=0.005, name="x")
+        wide_observation_bounds=True, sim_dt=0.005, name="x"
+    )
     assert S.learner_steps(S.Args()) == (512, 512)  # default ratio: 1024 envs * 32 / 64
 
 
@@ -907,7 +1021,9 @@ def test_capture_video_without_the_mp4_writer_fails_before_training(tmp_path, mo
 
 
 def test_capture_video_without_offscreen_gl_fails_before_training(tmp_path, monkeypatch):
-    monkeypatch.setattr(common.video, "offscreen_gl_problem", lambda backend=None: "offscreen rendering is unavailable: X")
+    monkeypatch.setattr(
+        common.video, "offscreen_gl_problem", lambda backend=None: "offscreen rendering is unavailable: X"
+    )
     with pytest.raises(SystemExit, match="--capture-video: offscreen rendering is unavailable"):
         S.main(["--capture-video", "--run-root", str(tmp_path)])
     assert os.listdir(tmp_path) == []
@@ -928,7 +1044,11 @@ def test_jaco_smoke_run(tmp_path):
         common.load_bank(os.path.join(run, "bank"), expected_env="op3")
     scalars = read_scalars(run)
     assert "task/lift_red_return" in scalars
-    assert scalars["perf/model_updates"]["values"] == [0, 2, 2] and scalars["perf/policy_updates"]["values"] == [0, 3, 3]
+    assert scalars["perf/model_updates"]["values"] == [0, 2, 2] and scalars["perf/policy_updates"]["values"] == [
+        0,
+        3,
+        3,
+    ]
     assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == ["2", "3"]  # every 2 + the end
     at_2 = tmp_path / "at_iteration_2"
     shutil.copytree(os.path.join(run, "checkpoints", "2"), at_2 / "checkpoints" / "2")
@@ -943,17 +1063,26 @@ def test_jaco_smoke_run(tmp_path):
 def test_two_devices_run_and_match_the_single_device_update(tmp_path):
     here = os.path.dirname(os.path.abspath(__file__))
     flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    code = (f"import sys; sys.path[:0] = [{os.path.dirname(here)!r}, {here!r}]; import test_selmo; "
-            f"test_selmo._two_device_checks({str(tmp_path)!r})")
-    r = subprocess.run([sys.executable, "-c", code], env={**os.environ, "XLA_FLAGS": flags}, capture_output=True,
-                       text=True, timeout=900)
+    code = (
+        f"import sys; sys.path[:0] = [{os.path.dirname(here)!r}, {here!r}]; import test_selmo; "
+        f"test_selmo._two_device_checks({str(tmp_path)!r})"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        env={**os.environ, "XLA_FLAGS": flags},
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-6000:]
     assert "two-device checks passed" in r.stdout
 
 
 def _close(a, b, **kw):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), **{"rtol": 1e-4, "atol": 1e-6, **kw})
+        np.testing.assert_allclose(
+            np.asarray(x, np.float64), np.asarray(y, np.float64), **{"rtol": 1e-4, "atol": 1e-6, **kw}
+        )
 
 
 def _two_device_checks(tmp):
@@ -978,7 +1107,10 @@ def _two_device_checks(tmp):
     # Per device: 2 actors x 2 iterations in D_M; 2 model steps of B/D = 4 items each into D_pi.
     np.testing.assert_array_equal(ts.model_replay.size, [4, 4])
     np.testing.assert_array_equal(ts.policy_replay.size, [8, 8])
-    assert ts.model_replay.data["obs"].sharding.spec == P("data") and ts.policy_params["params"]["mean"]["kernel"].sharding.is_fully_replicated
+    assert (
+        ts.model_replay.data["obs"].sharding.spec == P("data")
+        and ts.policy_params["params"]["mean"]["kernel"].sharding.is_fully_replicated
+    )
     assert ts.env_state.obs.shape[0] == 4 and len(ts.env_state.obs.addressable_shards) == 2
 
     # One model step and one policy step on 2 devices == the single-device update on the
