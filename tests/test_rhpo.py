@@ -5,9 +5,7 @@ import dataclasses
 import json
 import math
 import os
-import shutil
 import signal
-import time
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +17,7 @@ from benchmarks.tb_scalars import read_scalars
 import rhpo_mjx as rh
 import selmo_mjx
 from same_seed import assert_same_seed
+from stop_signal import signal_in_iteration_3
 
 OBS, ACT = 72, 9  # JACO
 TINY_NETS = dict(
@@ -458,21 +457,7 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(
     130; resumed it ends bit-exactly where `alone` does. A copy taken right after the checkpoint of
     iteration 2 (what a kill -9 there leaves), resumed, has curves without a hole."""
     killed = str(tmp_path / "killed")
-    save, due = common.run.save_checkpoint, common.run.checkpoint_due
-
-    def save_then_copy(run_dir, step, state, meta):
-        save(run_dir, step, state, meta)
-        if step == 2:
-            shutil.copytree(run_dir, killed)
-
-    def due_then_signal(iteration, *rest):
-        if iteration == 3:
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.5)  # for the thread that watches for signals
-        return due(iteration, *rest)
-
-    monkeypatch.setattr(common.run, "save_checkpoint", save_then_copy)
-    monkeypatch.setattr(common.run, "checkpoint_due", due_then_signal)
+    signal_in_iteration_3(monkeypatch, signal.SIGINT, killed)
     argv = [
         w
         for k, v in dataclasses.asdict(_tiny(tmp_path, bank, exp_name="sig")).items()

@@ -6,9 +6,7 @@ import glob
 import json
 import math
 import os
-import shutil
 import signal
-import time
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +17,7 @@ import common
 from benchmarks.tb_scalars import read_scalars
 import sacx_mjx as sx
 from same_seed import assert_same_seed
+from stop_signal import signal_in_iteration_3
 
 
 # -- Retrace ---------------------------------------------------------------------------------------
@@ -299,21 +298,7 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(tm
     checkpoint of iteration 2 (what a kill -9 there leaves), resumed, has curves without a hole."""
     alone = sx.train(_tiny(tmp_path / "alone", exp_name="alone"))
     killed = str(tmp_path / "killed")
-    save, due = common.run.save_checkpoint, common.run.checkpoint_due
-
-    def save_then_copy(run_dir, step, state, meta):
-        save(run_dir, step, state, meta)
-        if step == 2:
-            shutil.copytree(run_dir, killed)
-
-    def due_then_signal(iteration, *rest):
-        if iteration == 3:
-            os.kill(os.getpid(), signal.SIGTERM)
-            time.sleep(0.5)  # for the thread that watches for signals
-        return due(iteration, *rest)
-
-    monkeypatch.setattr(common.run, "save_checkpoint", save_then_copy)
-    monkeypatch.setattr(common.run, "checkpoint_due", due_then_signal)
+    signal_in_iteration_3(monkeypatch, signal.SIGTERM, killed)
     argv = [
         w
         for k, v in dataclasses.asdict(_tiny(tmp_path, exp_name="sig")).items()

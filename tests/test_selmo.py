@@ -14,7 +14,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 import types
 
 import jax
@@ -27,6 +26,7 @@ import common
 from benchmarks.tb_scalars import read_scalars
 import selmo_mjx as S
 from same_seed import assert_same_seed
+from stop_signal import signal_in_iteration_3
 
 TINY = dict(
     env="op3",
@@ -763,21 +763,7 @@ def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(
     _, _, learner = tiny
     full, _, _ = runs
     killed = str(tmp_path / "killed")
-    save, due = common.run.save_checkpoint, common.run.checkpoint_due
-
-    def save_then_copy(run_dir, step, state, meta):
-        save(run_dir, step, state, meta)
-        if step == 2:
-            shutil.copytree(run_dir, killed)
-
-    def due_then_signal(iteration, *rest):
-        if iteration == 3:
-            os.kill(os.getpid(), signal.SIGTERM)
-            time.sleep(0.5)  # for the thread that watches for signals
-        return due(iteration, *rest)
-
-    monkeypatch.setattr(common.run, "save_checkpoint", save_then_copy)
-    monkeypatch.setattr(common.run, "checkpoint_due", due_then_signal)
+    signal_in_iteration_3(monkeypatch, signal.SIGTERM, killed)
     with pytest.raises(SystemExit) as e:
         S.main(tiny_argv(tmp_path, exp_name="signalled", max_iterations=4))
     monkeypatch.undo()
