@@ -20,9 +20,11 @@ case ${1:-} in
     # shellcheck disable=SC2086
     $PYTHON selmo_mjx.py --env op3 --episode-length 20 --run-root "$root/selmo" $common > "$root/op3.log" 2>&1
     # shellcheck disable=SC2086
-    $PYTHON selmo_mjx.py --env jaco --episode-length 20 --run-root "$root/selmo" $common > "$root/jaco.log" 2>&1
+    $PYTHON selmo_mjx.py --env jaco --episode-length 20 --run-root "$root/selmo" $common --max-iterations 6 \
+      > "$root/jaco.log" 2>&1
     bank=$(ls -d "$root"/selmo/jaco__*/bank)
     $PYTHON rhpo_mjx.py --env jaco --task lift_red --bank "$bank" --phase early --early 0 1000 --num-skills 2 \
+      --allow-partial-interval \
       --run-root "$root/rhpo" --episode-length 8 --num-envs 2 --traj-len 4 --replay-size 16 --batch-size 2 \
       --samples-per-insert 2 --learning-starts 2 --total-env-steps 32 --eval-every 16 --eval-rollouts 2 \
       --policy-hidden 16 --high-level-hidden 16 --critic-hidden 16 16 --num-action-samples 3 \
