@@ -1,0 +1,1 @@
+B: python3 selmo_mjx.py --env jaco --exp-name abl_B --run-root runs/ablations --total-episodes 20000 --stop-after-s 1100 --checkpoint-every 0 --checkpoint-every-s 0 --eval-every-snapshots 10 --no-predict-delta --reward-exclude fingertip_sensors --policy-steps-ratio 4 
