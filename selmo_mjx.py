@@ -1,21 +1,13 @@
 """SelMo on MJX: curiosity-only off-policy exploration (paper Method + appendix B), one file.
 
     python selmo_mjx.py --env op3                      # the paper-size run (1e5 episodes)
-    python selmo_mjx.py --env op3 --num-envs 64 --total-episodes 2000 --model-replay-size 4096 \
-        --policy-replay-size 4096                      # a small run
     python selmo_mjx.py --resume runs/op3__selmo__1__1700000000     # continue a run exactly
     python selmo_mjx.py --evaluate runs/op3__selmo__1__1700000000   # its emergence timeline
 
-Data flow, all on the accelerator, one jitted function per iteration (`make_learner`):
-
-    N actors (current policy, sampled actions) --T-step trajectories--> model replay D_M
-    K model steps:  sample B eligible from D_M -> label r = tanh(eta_r * mean err^2) with the CURRENT
-                    world model -> one Adam step on the world model -> push labelled batch into D_pi
-    K policy steps: sample B eligible from D_pi -> Retrace critic + MPO policy/duals -> targets
-
-Top to bottom: Args; networks; losses (the world model and its curiosity reward, MPO, Retrace);
-the two replays and their sample caps; the jitted iteration; the data-parallel layer around it
-(skip it for one device); the training loop. The snapshot bank, checkpoints, evaluation, plots and
+One jitted function per iteration (`make_learner`): N actors collect T-step trajectories into D_M;
+K model steps each label a batch from D_M with r = tanh(eta_r * mean err^2) under the CURRENT world
+model, take one Adam step on it and push the labelled batch into D_pi; K policy steps train the
+Retrace critic and the MPO policy on batches from D_pi. The bank, checkpoints, evaluation, plots and
 videos are common/'s. Choices the paper leaves open: README.md, "Choices and deviations".
 """
 
@@ -23,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import os
 import sys
@@ -34,15 +25,11 @@ import common
 from common import parallel
 
 
-# =============================================================================================
-# Config (paper values unless noted; README "Choices and deviations" says why where they differ)
-# =============================================================================================
+# ==== Config (paper values unless noted; README "Choices and deviations" says why where they differ) ====
 @dataclasses.dataclass
-class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the three scripts share, then SelMo's
+class Args(common.BankEvalArgs, common.RunArgs):  # the shared run flags, the bank-evaluation flags, then SelMo's
     exp_name: str = "selmo"
     """Name of the experiment (part of the run directory name)."""
-    resume: Optional[str] = None
-    """Run directory to continue exactly, with its own config; of the flags given, only --total-episodes, --max-iterations, --stop-after-s, --checkpoint-every(-s), --track, --wandb-* and the evaluation and video flags change it."""
     num_seeds: int = 1
     """Train seeds seed .. seed+num_seeds-1 side by side in one process, one run directory and bank each (README, "seeds")."""
     env: str = "op3"
@@ -152,39 +139,10 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
     snapshot_every_episodes: int = 100
     """Append the policy to the snapshot bank every this many episodes (at most once per iteration; plus the initial one)."""
 
-    # -- emergence timelines and videos (paper Figs 3, 4) --
-    evaluate: Optional[str] = None
-    """Evaluate the bank of this run directory (timeline.csv/png, behaviour map, videos) instead of training."""
-    evaluate_at_end: bool = True
-    """Evaluate the whole bank when training ends (as --evaluate does)."""
-    eval_snapshot_chunk: int = 0
-    """Snapshots evaluated per batched job; 0 = the whole bank in one job (set e.g. 8 on a CPU)."""
-    eval_every_snapshots: int = 10
-    """During training, evaluate every this-many-th snapshot into TensorBoard's `timeline/`; 0 = off."""
-    capture_video: bool = False
-    """Write mp4s of chosen snapshots and a montage into the run's `videos/` (headless: MUJOCO_GL=egl or osmesa)."""
-    video_at_episodes: tuple[int, ...] = ()
-    """Snapshots to film by episode count (nearest); with --video-best-on empty too: first, middle, last."""
-    video_best_on: tuple[str, ...] = ()
-    """Also film the snapshot with the best mean return on each of these tasks."""
-    behaviour_novelty_threshold: float = common.NOVELTY_THRESHOLD
-    """A snapshot whose behaviour lies farther than this from every earlier one starts a phase (RMS z-score; `common.segment_phases`)."""
-
 
 # Flags of `Args` a resumed run may change without changing the computation.
 RUN_LENGTH_FLAGS = ("total_episodes", "max_iterations", "stop_after_s", *common.RUN_FLAGS)
-# Flags that change what is evaluated or filmed, never the training computation.
-EVAL_FLAGS = (
-    "evaluate",
-    "evaluate_at_end",
-    "eval_rollouts",
-    "eval_snapshot_chunk",
-    "eval_every_snapshots",
-    "capture_video",
-    "video_at_episodes",
-    "video_best_on",
-    "behaviour_novelty_threshold",
-)
+EVAL_FLAGS = (*common.BANK_EVAL_FLAGS, "eval_rollouts")  # what is evaluated or filmed, never trained
 # What --resume takes from the command line; every other flag keeps the run's value.
 RESUMABLE = RUN_LENGTH_FLAGS + EVAL_FLAGS
 
@@ -208,9 +166,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 
-# =============================================================================================
-# Networks (a bank snapshot is a `Policy`'s params: `policy_apply` and `policy_mean` run them)
-# =============================================================================================
+# ==== Networks (a bank snapshot is a `Policy`'s params: `policy_apply` and `policy_mean` run them) ====
 def normalize_obs(obs: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
     """Fixed-bounds map of observations into [-1, 1], clipped (excursions saturate)."""
     low, high = jnp.asarray(low), jnp.asarray(high)
@@ -218,6 +174,13 @@ def normalize_obs(obs: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
 
 
 _small_init = nn.initializers.variance_scaling(1e-4, "fan_in", "truncated_normal")  # acme's heads
+
+
+def elu_torso(x, hidden: Sequence[int], dtype):
+    """Dense layers `hidden_i` of widths `hidden`, each followed by elu (inside a compact module)."""
+    for i, h in enumerate(hidden):
+        x = nn.elu(nn.Dense(h, dtype=dtype, name=f"hidden_{i}")(x))
+    return x
 
 
 class Policy(nn.Module):
@@ -231,13 +194,9 @@ class Policy(nn.Module):
 
     @nn.compact
     def __call__(self, obs):
-        x = obs
-        for i, h in enumerate(self.hidden):
-            x = nn.elu(nn.Dense(h, dtype=self.dtype, name=f"hidden_{i}")(x))
-        mean = nn.Dense(self.action_size, kernel_init=_small_init, dtype=self.dtype, name="mean")(x).astype(jnp.float32)
-        raw = nn.Dense(self.action_size, kernel_init=_small_init, dtype=self.dtype, name="stddev")(x).astype(
-            jnp.float32
-        )
+        x = elu_torso(obs, self.hidden, self.dtype)
+        head = functools.partial(nn.Dense, self.action_size, kernel_init=_small_init, dtype=self.dtype)
+        mean, raw = (head(name=name)(x).astype(jnp.float32) for name in ("mean", "stddev"))
         # acme's MultivariateNormalDiagHead: stddev starts at init_scale, never below min_scale.
         std = jax.nn.softplus(raw) * (self.init_scale / jax.nn.softplus(0.0)) + self.min_scale
         return mean, std
@@ -251,9 +210,7 @@ class Critic(nn.Module):
 
     @nn.compact
     def __call__(self, obs, action):
-        x = jnp.tanh(jnp.concatenate([obs, jnp.clip(action, -1.0, 1.0)], axis=-1))
-        for i, h in enumerate(self.hidden):
-            x = nn.elu(nn.Dense(h, dtype=self.dtype, name=f"hidden_{i}")(x))
+        x = elu_torso(jnp.tanh(jnp.concatenate([obs, jnp.clip(action, -1.0, 1.0)], axis=-1)), self.hidden, self.dtype)
         q = nn.Dense(1, kernel_init=nn.initializers.truncated_normal(0.01), dtype=self.dtype, name="q")(x)
         return q[..., 0].astype(jnp.float32)
 
@@ -267,9 +224,7 @@ class WorldModel(nn.Module):
 
     @nn.compact
     def __call__(self, obs, action):
-        x = jnp.concatenate([obs, jnp.clip(action, -1.0, 1.0)], axis=-1)
-        for i, h in enumerate(self.hidden):
-            x = nn.elu(nn.Dense(h, dtype=self.dtype, name=f"hidden_{i}")(x))
+        x = elu_torso(jnp.concatenate([obs, jnp.clip(action, -1.0, 1.0)], axis=-1), self.hidden, self.dtype)
         return nn.Dense(self.state_dim, dtype=self.dtype, name="out")(x).astype(jnp.float32)
 
 
@@ -309,9 +264,7 @@ def policy_mean(params, obs, obs_bounds):
     return jnp.clip(policy_apply(params, obs, obs_bounds)[0], -1.0, 1.0)
 
 
-# =============================================================================================
-# Losses: the world model and the curiosity reward
-# =============================================================================================
+# ==== Losses: the world model and the curiosity reward ====
 def world_model_errors(model_params, model: WorldModel, obs_n, action, next_obs_n, predict_delta: bool):
     """Squared prediction error per dimension, all in normalised space: [..., state_dim]."""
     out = model.apply(model_params, obs_n, action)
@@ -335,11 +288,10 @@ def update_err_mean(err_mean, sq_err, count, rate: float):
 
 
 def reward_dim_scale(err_mean, dim_weights, floor: float):
-    """[D] weight of each dimension's squared error under --normalize-reward-dims: m_bar / max(m_d,
-    floor * m_bar), with m_bar the mean running error over the reward's dimensions. A dimension
-    that is always mispredicted (touch) counts as much as a typical one, whatever its noise; a
-    dimension the model usually gets right weighs up to 1/floor times more when it is suddenly
-    wrong (a lifted cube's height). The reward's scale on typical data stays that of the paper's."""
+    """[D] weights of the squared errors under --normalize-reward-dims: m_bar / max(m_d, floor * m_bar),
+    m_bar the mean running error over the reward's dimensions. An always mispredicted dimension (touch)
+    counts as a typical one; one usually predicted well weighs up to 1/floor more when it is suddenly
+    wrong (a lifted cube's height). On typical data the reward keeps the paper's scale."""
     m_bar = jnp.sum(err_mean * dim_weights) / jnp.maximum(jnp.sum(dim_weights), 1.0)
     return m_bar / jnp.maximum(jnp.maximum(err_mean, floor * m_bar), 1e-12)
 
@@ -369,21 +321,15 @@ def group_matrix(obs_slices: dict, state_dim: int) -> np.ndarray:
 
 
 def curiosity_group_stats(sq_err, groups, eta_r: float, mean_over_dims: bool, dim_weights):
-    """What each observation group adds to the curiosity reward, for diagnostics.
-
-    sq_err [..., D] and groups [D, G] (`group_matrix`). Returns (err [G], reward_without [G]):
-    each group's summed squared error averaged over the batch (its share is err / err.sum()), and
-    the mean reward if that group were also left out of err^2.
-    """
+    """Diagnostics: (err [G], reward_without [G]) of sq_err [..., D] and groups [D, G] (`group_matrix`),
+    each group's summed squared error averaged over the batch, and the mean reward without that group."""
     err = jnp.mean(sq_err.reshape(-1, sq_err.shape[-1]), axis=0) @ groups
     without = dim_weights[:, None] * (1.0 - groups)  # [D, G]: the reward's dimensions minus group g
     r_without = jax.vmap(lambda w: jnp.mean(curiosity_reward(sq_err, eta_r, mean_over_dims, w)), in_axes=1)(without)
     return err, r_without
 
 
-# =============================================================================================
-# Losses: MPO
-# =============================================================================================
+# ==== Losses: MPO ====
 def gaussian_log_prob(x, mean, std):
     """Log density of a diagonal Gaussian: the per-dimension terms summed over the last axis."""
     return jnp.sum(-0.5 * jnp.square((x - mean) / std) - jnp.log(std) - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
@@ -443,12 +389,9 @@ def kl_penalty_and_dual_loss(kl, alpha, epsilon: float):
 
 def mpo_loss(duals: Duals, online_mean, online_std, target_mean, target_std, actions, q_values, args: Args):
     """Decoupled Gaussian MPO (Abdolmaleki et al. 2018, acme's layout), non-distributional critic.
-
-    online_*/target_*: [S, D]; actions sampled from the target policy [N, S, D]; q_values [N, S].
-    The online policy is split into N(online_mean, target_std) (trained by the mean-KL) and
-    N(target_mean, online_std) (trained by the stddev-KL), each fitted to the E-step weights,
-    with per-dimension mean/stddev KL constraints and MO-MPO's action penalisation (acme's defaults).
-    """
+    online_*/target_*: [S, D]; actions sampled from the target policy [N, S, D]; q_values [N, S]. The
+    online policy is split into N(online_mean, target_std) and N(target_mean, online_std), each fitted
+    to the E-step weights under its own KL bound (per dimension), with MO-MPO's action penalisation."""
     temperature = dual_value(duals.log_temperature)
     alpha_mean, alpha_std = dual_value(duals.log_alpha_mean), dual_value(duals.log_alpha_stddev)
     weights, loss_temperature = e_step_weights_and_temperature_loss(q_values, args.epsilon, temperature)
@@ -493,31 +436,22 @@ def clip_duals(duals: Duals) -> Duals:
     return jax.tree.map(lambda x: jnp.maximum(x, _MIN_LOG_DUAL), duals)
 
 
-# =============================================================================================
-# Losses: Retrace
-# =============================================================================================
+# ==== Losses: Retrace ====
 def trace_coefficients(log_rho, retrace_lambda: float):
     """Retrace's truncated importance weights c = lambda * min(1, pi(a|s) / mu(a|s))."""
     return retrace_lambda * jnp.minimum(1.0, jnp.exp(log_rho))
 
 
 def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount):
-    """Retrace Q targets of one trajectory (all inputs [T]), computed backwards (Munos et al. 2016).
-
-    The policy step uses them with target networks for Q and for V(s') = E_{a ~ pi_target}
-    Q_target(s', a) (num_action_samples samples), c_t = lambda min(1, pi_target / mu), lambda 0.95.
+    """Retrace Q targets of one trajectory (all inputs [T]; Munos et al. 2016), with target networks:
 
     G_{T-1} = r + g (1 - term) V(s'_{T-1})
     G_t     = r_t + g (1 - term_t) [V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1}))]
 
-    `v_next[t]` = E_pi Q_target(s'_t, .) at the TRUE next observation; `q_taken[t]` = Q_target(s_t,
-    a_t); `c[t]` = lambda min(1, pi/mu) at step t; `episode_end[t]` = the episode ended at step t
-    (termination or truncation): s_{t+1} then belongs to a new episode, so the trace is cut there.
-    Terminal steps never bootstrap; truncated ones bootstrap from V(s'_t).
-
-    The recursion is affine, G_t = a_t + b_t G_{t+1} (G_T = 0), so it runs as a parallel scan over
-    the composed maps in log2(T) rounds: a sequential lax.scan cost T rounds of tiny kernels, most
-    of the critic step's launches on a GPU (profile in BENCHMARKS.md).
+    v_next[t] = E_pi Q_target(s'_t, .) at the TRUE next observation, q_taken[t] = Q_target(s_t, a_t),
+    c[t] = lambda min(1, pi/mu); the trace is cut where an episode ended (episode_end, termination or
+    truncation); terminal steps never bootstrap, truncated ones bootstrap from V(s'_t). G_t = a_t +
+    b_t G_{t+1} is affine, so it runs as a parallel scan in log2(T) rounds, not T rounds of tiny kernels.
     """
     shift = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])  # noqa: E731  (x_{t+1}, 0 at T)
     keep = discount * (1.0 - terminal)
@@ -531,15 +465,11 @@ def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount)
 
 
 def value_rows(obs, next_obs, truncation, one_truncation_per_trajectory: bool):
-    """The states ([B, R, O]) at which the target policy and critic are evaluated, and for each
-    step t the row that holds s'_t ([B, T] int), so V(s'_t) = V[rows[t]].
-
-    Rows 0..T-1 are s_0..s_{T-1} (the E-step's states). Since s'_t = s_{t+1} inside an episode,
-    only two more rows are needed when at most one time limit falls in a trajectory (episodes of
-    at least T steps): s'_{T-1}, and the true last observation s'_tau of a truncation at tau.
-    After a termination s'_t != s_{t+1}, but Retrace never bootstraps there, so the row used does
-    not matter. That is R = T + 2 rows instead of 2T (the critic's sampled-action pass, ~85% of
-    an update's FLOPs, halves). Otherwise every s'_t gets its own row (R = 2T).
+    """The states [B, R, O] at which the target policy and critic run, and the row of each s'_t
+    ([B, T] int), so that V(s'_t) = V[rows[t]]. Rows 0..T-1 are s_0..s_{T-1}; since s'_t = s_{t+1}
+    inside an episode, two more rows suffice when at most one time limit falls in a trajectory:
+    s'_{T-1} and the true last observation of the truncation (after a termination Retrace does not
+    bootstrap). R = T + 2 instead of 2T halves the critic's sampled-action pass (~85% of the FLOPs).
     """
     B, T = truncation.shape
     if not one_truncation_per_trajectory:
@@ -551,9 +481,7 @@ def value_rows(obs, next_obs, truncation, one_truncation_per_trajectory: bool):
     return jnp.concatenate([obs, extra], axis=1), rows
 
 
-# =============================================================================================
-# Replay: fixed-size device arrays of whole trajectories, with per-item sample counters
-# =============================================================================================
+# ==== Replay: fixed-size device arrays of whole trajectories, with per-item sample counters ====
 # D_M (model replay) takes every collected trajectory, random replacement when full; D_pi (policy
 # replay) takes each model batch with its curiosity labels, FIFO. A trajectory is drawn at most
 # n_max (D_M) or m_max (D_pi) times: `replay_sample` draws only among items under the cap.
@@ -615,9 +543,7 @@ def replay_take(replay: Replay, idx) -> tuple[Replay, dict]:
     return replay._replace(count=replay.count.at[idx].add(1)), batch
 
 
-# =============================================================================================
-# Training state and the jitted iteration
-# =============================================================================================
+# ==== Training state and the jitted iteration ====
 class TrainState(NamedTuple):
     env_state: Any  # brax State of the N actors (episodes continue across iterations)
     ep_return: jax.Array  # [N, tasks] running task returns of the current episodes
@@ -659,12 +585,18 @@ class Learner(NamedTuple):
 
 
 def learner_steps(args: Args) -> tuple[int, int]:
-    """(model steps, policy steps) per iteration: K = N * samples_per_insert / B, so each of the N
-    trajectories an iteration inserts is drawn ~samples_per_insert = 32 times, the cap n_max (the
-    paper's ratio with one actor). An update only runs while its replay holds >= B eligible items
-    (otherwise that step is skipped: the learner waits)."""
+    """(model steps, policy steps) per iteration: K = N * samples_per_insert / B, so each inserted
+    trajectory is drawn ~32 times, the cap n_max (the paper's ratio with one actor). A step is skipped
+    while its replay holds fewer than B eligible items."""
     k = max(1, round(args.num_envs * args.samples_per_insert / args.batch_size))
     return k, int(round(k * args.policy_steps_ratio))
+
+
+def if_ready(ok, update, ts):
+    """(update(ts), ok) where ok, else (ts with zero stats, ok): the learner waits for data."""
+    skip = lambda ts: (ts, jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: update(ts)[1])))  # noqa: E731
+    ts, stats = jax.lax.cond(ok, update, skip, ts)
+    return ts, (ok, stats)
 
 
 def _masked_mean(stats: dict, ok):
@@ -682,6 +614,12 @@ def make_optimizers(args: Args):
         optax.chain(clip, optax.adam(args.critic_lr)),
         optax.chain(clip, optax.adam(args.dual_lr)),
     )
+
+
+def optimizer_step(tx, grads, opt_state, params):
+    """(params, opt_state) after one step of the optax transformation `tx`."""
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
 
 
 def make_learner(args: Args, env) -> Learner:
@@ -716,15 +654,8 @@ def make_learner(args: Args, env) -> Learner:
         policy_params = policy.init(k_p, o)
         critic_params = critic.init(k_c, o, a)
         duals = init_duals(args, act_size)
-        f32 = lambda *s: jnp.zeros((T,) + s, jnp.float32)  # noqa: E731
-        traj = dict(
-            obs=f32(obs_size),
-            action=f32(act_size),
-            logp=f32(),
-            next_obs=f32(obs_size),
-            terminal=f32(),
-            truncation=f32(),
-        )
+        shapes = dict(obs=(obs_size,), action=(act_size,), logp=(), next_obs=(obs_size,), terminal=(), truncation=())
+        traj = {k: jnp.zeros((T, *shape), jnp.float32) for k, shape in shapes.items()}
         z = jnp.zeros((), jnp.int32)
         return TrainState(
             env_state,
@@ -741,7 +672,7 @@ def make_learner(args: Args, env) -> Learner:
             duals,
             dual_tx.init(duals),
             replay_init(args.model_replay_size, traj),
-            replay_init(args.policy_replay_size, {**traj, "reward": f32()}),
+            replay_init(args.policy_replay_size, {**traj, "reward": jnp.zeros((T,), jnp.float32)}),
             z,
             z,
             jnp.zeros((obs_size,), jnp.float32),
@@ -763,29 +694,15 @@ def make_learner(args: Args, env) -> Learner:
             trunc = nxt.info["truncation"].astype(jnp.float32)
             task_r = jnp.stack([nxt.metrics[t] for t in tasks], axis=-1)
             ep_ret, ep_len = ep_ret + task_r, ep_len + 1
-            finished = dict(
-                episodes=finished["episodes"] + jnp.sum(done),
-                returns=finished["returns"] + jnp.sum(ep_ret * done[:, None], axis=0),
-                lengths=finished["lengths"] + jnp.sum(ep_len * done),
-                step_rewards=finished["step_rewards"] + jnp.sum(task_r, axis=0),
-            )
-            transition = dict(
-                obs=obs,
-                action=action,
-                logp=logp,
-                next_obs=nxt.info["obs_before_reset"],
-                terminal=done * (1.0 - trunc),
-                truncation=trunc,
-            )
+            ended = (jnp.sum(done), jnp.sum(ep_ret * done[:, None], axis=0), jnp.sum(ep_len * done))
+            finished = jax.tree.map(jnp.add, finished, (*ended, jnp.sum(task_r, axis=0)))
+            next_obs, terminal = nxt.info["obs_before_reset"], done * (1.0 - trunc)
+            transition = dict(obs=obs, action=action, logp=logp, next_obs=next_obs, terminal=terminal, truncation=trunc)
             ep_ret, ep_len = ep_ret * (1.0 - done[:, None]), jnp.where(done > 0, 0, ep_len)
             return (nxt, ep_ret, ep_len, finished), transition
 
-        finished0 = dict(
-            episodes=jnp.zeros(()),
-            returns=jnp.zeros((len(tasks),)),
-            lengths=jnp.zeros(()),
-            step_rewards=jnp.zeros((len(tasks),)),
-        )
+        # Of the episodes that ended: count, task returns, lengths; and the task rewards of all steps.
+        finished0 = (jnp.zeros(()), jnp.zeros((len(tasks),)), jnp.zeros(()), jnp.zeros((len(tasks),)))
         (env_state, ep_ret, ep_len, finished), traj = jax.lax.scan(
             step, (ts.env_state, ts.ep_return, ts.ep_length, finished0), jax.random.split(dev.own_key(k_steps), T)
         )
@@ -808,12 +725,9 @@ def make_learner(args: Args, env) -> Learner:
         if args.normalize_reward_dims:
             sq = sq * reward_dim_scale(err_mean, reward_weights, args.reward_norm_floor)
         reward = curiosity_reward(sq, args.eta_r, args.reward_mean_over_dims, reward_weights)
-        updates, model_opt = model_tx.update(dev.mean(grads), ts.model_opt, ts.model_params)
+        model_params, model_opt = optimizer_step(model_tx, dev.mean(grads), ts.model_opt, ts.model_params)
         ts = ts._replace(
-            model_params=optax.apply_updates(ts.model_params, updates),
-            model_opt=model_opt,
-            model_steps=ts.model_steps + 1,
-            err_mean=err_mean,
+            model_params=model_params, model_opt=model_opt, model_steps=ts.model_steps + 1, err_mean=err_mean
         )
         # Which observation groups the reward comes from: each group's share of the squared error,
         # and the reward without it (a group the model cannot predict dominates the reward).
@@ -846,11 +760,7 @@ def make_learner(args: Args, env) -> Learner:
             policy_replay = replay_insert_fifo(ts.policy_replay, {**batch, "reward": reward})
             return ts._replace(model_replay=model_replay, policy_replay=policy_replay), stats
 
-        def skip(ts):
-            return ts, jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: update(ts)[1]))
-
-        ts, stats = jax.lax.cond(ok, update, skip, ts)
-        return ts, (ok, stats)
+        return if_ready(ok, update, ts)
 
     # -- policy and critic: Retrace targets, MPO E- and M-step -----------------------------------
     one_truncation = env.episode_length >= T  # two time limits are >= episode_length steps apart
@@ -882,15 +792,9 @@ def make_learner(args: Args, env) -> Learner:
         c = trace_coefficients(log_rho, args.retrace_lambda)
         q_taken_target = critic.apply(target_critic_params, s, action)
         end = jnp.maximum(batch["terminal"], batch["truncation"])
-        shape = (B, T)
+        per_step = [x.reshape(B, T) for x in (q_taken_target, v_next, c)]
         g = jax.vmap(retrace_targets, in_axes=(0, 0, 0, 0, 0, 0, None))(
-            batch["reward"],
-            batch["terminal"],
-            end,
-            q_taken_target.reshape(shape),
-            v_next.reshape(shape),
-            c.reshape(shape),
-            args.discount,
+            batch["reward"], batch["terminal"], end, *per_step, args.discount
         )
         q = critic.apply(critic_params, s, action)
         critic_loss = 0.5 * jnp.mean(jnp.square(q - jax.lax.stop_gradient(g.reshape(-1))))
@@ -898,13 +802,9 @@ def make_learner(args: Args, env) -> Learner:
         o_mean, o_std = policy.apply(policy_params, s)
         mpo, stats = mpo_loss(duals, o_mean, o_std, t_mean, t_std, sampled, q_improve, args)
         stats.update(
-            {
-                "losses/critic_loss": critic_loss,
-                "critic/q_mean": jnp.mean(q),
-                "critic/target_mean": jnp.mean(g),
-                "critic/retrace_c_mean": jnp.mean(c),
-            }
+            {"losses/critic_loss": critic_loss, "critic/q_mean": jnp.mean(q), "critic/target_mean": jnp.mean(g)}
         )
+        stats["critic/retrace_c_mean"] = jnp.mean(c)
         return mpo + critic_loss, stats
 
     grad_fn = jax.grad(policy_losses, argnums=(0, 1, 2), has_aux=True)
@@ -919,18 +819,14 @@ def make_learner(args: Args, env) -> Learner:
             ts.policy_params, ts.critic_params, ts.duals, ts.target_policy_params, ts.target_critic_params, batch, noise
         )
         g_pi, g_q, g_dual, stats = dev.mean((g_pi, g_q, g_dual, stats))
-        up, policy_opt = policy_tx.update(g_pi, ts.policy_opt, ts.policy_params)
-        policy_params = optax.apply_updates(ts.policy_params, up)
-        up, critic_opt = critic_tx.update(g_q, ts.critic_opt, ts.critic_params)
-        critic_params = optax.apply_updates(ts.critic_params, up)
-        up, dual_opt = dual_tx.update(g_dual, ts.dual_opt, ts.duals)
-        duals = clip_duals(optax.apply_updates(ts.duals, up))
-        steps = ts.policy_steps + 1
-        period = args.target_update_period
+        policy_params, policy_opt = optimizer_step(policy_tx, g_pi, ts.policy_opt, ts.policy_params)
+        critic_params, critic_opt = optimizer_step(critic_tx, g_q, ts.critic_opt, ts.critic_params)
+        duals, dual_opt = optimizer_step(dual_tx, g_dual, ts.dual_opt, ts.duals)
+        steps, period = ts.policy_steps + 1, args.target_update_period
         ts = ts._replace(
             policy_params=policy_params,
             critic_params=critic_params,
-            duals=duals,
+            duals=clip_duals(duals),
             policy_opt=policy_opt,
             critic_opt=critic_opt,
             dual_opt=dual_opt,
@@ -953,11 +849,7 @@ def make_learner(args: Args, env) -> Learner:
             policy_replay, batch = replay_take(ts.policy_replay, idx)
             return policy_update(ts._replace(policy_replay=policy_replay), batch, k_loss)
 
-        def skip(ts):
-            return ts, jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: update(ts)[1]))
-
-        ts, stats = jax.lax.cond(ok, update, skip, ts)
-        return ts, (ok, stats)
+        return if_ready(ok, update, ts)
 
     # -- one iteration ----------------------------------------------------------------------------
     def iteration(ts: TrainState):
@@ -968,14 +860,13 @@ def make_learner(args: Args, env) -> Learner:
         ts, (m_ok, m_stats) = jax.lax.scan(model_step, ts, jax.random.split(key_model, k_model))
         ts, (p_ok, p_stats) = jax.lax.scan(policy_step, ts, jax.random.split(key_policy, k_policy))
         metrics = {**_masked_mean(m_stats, m_ok), **_masked_mean(p_stats, p_ok)}
-        finished = dev.sum(finished)  # episode counts and returns of all devices' actors
-        episodes = finished["episodes"]
+        episodes, returns, lengths, step_rewards = dev.sum(finished)  # all devices' actors
         metrics.update(
             {
                 "perf/model_updates": jnp.sum(m_ok),
                 "perf/policy_updates": jnp.sum(p_ok),
                 "charts/episodes_this_iter": episodes,
-                "charts/episode_length": finished["lengths"] / jnp.maximum(episodes, 1),
+                "charts/episode_length": lengths / jnp.maximum(episodes, 1),
                 "charts/terminations": dev.sum(jnp.sum(traj["terminal"])),
                 "replay/model_size": dev.sum(ts.model_replay.size),
                 "replay/model_eligible": dev.sum(jnp.sum(replay_eligible(ts.model_replay, args.n_max))),
@@ -984,26 +875,15 @@ def make_learner(args: Args, env) -> Learner:
             }
         )
         for i, t in enumerate(tasks):
-            metrics[f"task/{t}_return"] = finished["returns"][i] / jnp.maximum(episodes, 1)
-            metrics[f"task/{t}_step_reward"] = finished["step_rewards"][i] / (N * T)
+            metrics[f"task/{t}_return"] = returns[i] / jnp.maximum(episodes, 1)
+            metrics[f"task/{t}_step_reward"] = step_rewards[i] / (N * T)
         return ts, metrics
 
     if args.num_seeds > 1:  # S independent learners: every leaf gains a leading seed axis
         init, iteration = jax.vmap(init), jax.vmap(iteration)  # init then takes the seeds' keys [S, 2]
     layer = parallel.data_parallel(init, iteration, SHARDED_FIELDS, D)
-    return Learner(
-        layer.init,
-        layer.iteration,
-        model_step,
-        policy_step,
-        model_sample,
-        policy_sample,
-        model_update,
-        policy_update,
-        D,
-        layer.sharding,
-        layer.distribute,
-    )
+    fns = (model_step, policy_step, model_sample, policy_sample, model_update, policy_update)
+    return Learner(layer.init, layer.iteration, *fns, D, layer.sharding, layer.distribute)
 
 
 def seed_state(ts: TrainState, i: int) -> TrainState:
@@ -1011,84 +891,44 @@ def seed_state(ts: TrainState, i: int) -> TrainState:
     return jax.tree.map(lambda x: x[i], ts)
 
 
-# Split over devices along their leading axis (actors, replay slots), see `common.parallel`; every
-# other TrainState field (params, optimisers, duals, step counters, RNG key) is replicated. Each
-# device runs N/D actors and holds 1/D of each replay (its own counters, FIFO pointer, random
-# replacement); per step it samples its own B/D eligible items, so the batch is still B, and
-# gradients are averaged, which is one step on the concatenated batch because every loss is a mean
-# over it. K is unchanged, so each trajectory is still drawn ~32 times. An update runs only when
-# every shard holds >= B/D eligible items.
+# Split over devices along their leading axis (`common.parallel`); the other fields are replicated.
+# Each device runs N/D actors, holds 1/D of each replay and samples B/D items per step; the averaged
+# gradients are one step on the concatenated batch (every loss is a mean over it). An update runs
+# only when every shard holds >= B/D eligible items.
 SHARDED_FIELDS = ("env_state", "ep_return", "ep_length", "model_replay", "policy_replay")
 
 
-# =============================================================================================
-# Training loop
-# =============================================================================================
+# ==== Training loop ====
 def validate_args(args: Args) -> None:
     """Raise a one-line ValueError for settings that cannot run."""
     common.check_flags(
         args,
-        positive=[
-            "num_envs",
-            "traj_len",
-            "model_replay_size",
-            "policy_replay_size",
-            "n_max",
-            "m_max",
-            "batch_size",
-            "total_episodes",
-            "num_action_samples",
-            "target_update_period",
-            "snapshot_every_episodes",
-            "eval_rollouts",
-            "samples_per_insert",
-            "model_lr",
-            "policy_lr",
-            "critic_lr",
-            "dual_lr",
-            "eta_r",
-            "epsilon",
-            "epsilon_mean",
-            "epsilon_stddev",
-            "policy_init_scale",
-        ],
-        non_negative=[
-            "max_iterations",
-            "checkpoint_every",
-            "checkpoint_every_s",
-            "stop_after_s",
-            "eval_snapshot_chunk",
-            "eval_every_snapshots",
-            "policy_steps_ratio",
-            "behaviour_novelty_threshold",
-        ],
+        positive="num_envs traj_len model_replay_size policy_replay_size n_max m_max batch_size total_episodes "
+        "num_action_samples target_update_period snapshot_every_episodes eval_rollouts samples_per_insert model_lr "
+        "policy_lr critic_lr dual_lr eta_r epsilon epsilon_mean epsilon_stddev policy_init_scale num_seeds".split(),
+        non_negative="max_iterations checkpoint_every checkpoint_every_s stop_after_s eval_snapshot_chunk "
+        "eval_every_snapshots policy_steps_ratio behaviour_novelty_threshold num_devices".split(),
         unit_interval=["discount", "retrace_lambda"],
     )
     if args.batch_size > min(args.model_replay_size, args.policy_replay_size):
         raise ValueError(
-            f"--batch-size {args.batch_size} exceeds a replay size "
-            f"({args.model_replay_size}, {args.policy_replay_size})"
+            f"--batch-size {args.batch_size} exceeds a replay size ({args.model_replay_size}, {args.policy_replay_size})"
         )
     if args.num_envs > args.model_replay_size:
         raise ValueError(
-            f"--num-envs {args.num_envs} exceeds --model-replay-size "
-            f"{args.model_replay_size}: one collect must fit into D_M"
+            f"--num-envs {args.num_envs} exceeds --model-replay-size {args.model_replay_size}: one collect must fit into D_M"
         )
     if args.episode_length is not None and args.episode_length <= 0:
         raise ValueError(f"--episode-length must be positive, got {args.episode_length}")
-    if args.num_devices < 0:
-        raise ValueError(f"--num-devices must be >= 0 (0: all visible), got {args.num_devices}")
     d = parallel.num_devices(args.num_devices)
     for name in ["num_envs", "batch_size", "model_replay_size", "policy_replay_size"]:
         if getattr(args, name) % d:
             raise ValueError(
-                f"--{name.replace('_', '-')} {getattr(args, name)} is not divisible by "
-                f"--num-devices {d}: every device holds an equal share"
+                f"{common.flag(name)} {getattr(args, name)} is not divisible by --num-devices {d}: every device "
+                "holds an equal share"
             )
     if d > jax.device_count():
         raise ValueError(f"--num-devices {d} but only {jax.device_count()} device(s) visible")
-    if args.num_seeds < 1:
-        raise ValueError(f"--num-seeds must be positive, got {args.num_seeds}")
     if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
         raise ValueError(
             "--track logs one W&B run per process: use --num-seeds 1 with --track "
@@ -1099,24 +939,12 @@ def validate_args(args: Args) -> None:
             f"--num-seeds {args.num_seeds} runs its seeds on one device; pass --num-devices 1 "
             "(or one seed per process with --num-devices)"
         )
-
-
-def parse_env_config(items: Sequence[str]) -> dict:
-    """{key: value} of KEY=VALUE strings, each value read as JSON (a bare word stays a string)."""
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--env-config {item!r} is not KEY=VALUE (e.g. wide_observation_bounds=true)")
-        try:
-            out[key] = json.loads(value)
-        except ValueError:
-            out[key] = value
-    return out
+    if args.track:
+        common.require_wandb()
 
 
 def make_env(args: Args):
-    overrides = parse_env_config(args.env_config)
+    overrides = common.parse_env_config(args.env_config)
     if args.episode_length is not None:
         overrides["episode_length"] = args.episode_length
     return envs.make(args.env, **overrides)
@@ -1137,216 +965,157 @@ def get_learner(args: Args):
     return _get_learner(dataclasses.replace(args, num_devices=parallel.num_devices(args.num_devices)))
 
 
-def args_from_config(config: dict, where: str) -> Args:
-    """The Args of a saved run config (config.json or a bank's, read from `where`): one-line
-    ValueErrors for a key Args lacks or a value of the wrong type (`common.config_args`)."""
-    return common.config_args(Args, config, where, "selmo_mjx.py")
-
-
 @functools.lru_cache(maxsize=None)
-def _mean_policy_fn(low: tuple, high: tuple):
-    """policy_fn(params, obs) for `common.evaluate_policies`; cached so that one function object
-    per bounds keeps the compiled evaluator alive across calls (it is a static jit argument)."""
+def mean_policy_fn(low: tuple, high: tuple):
+    """policy_fn(params, obs) of `common.evaluate_policies` for snapshots normalised with (low, high):
+    one function per bounds, so that its compiled evaluator (a static jit argument) is reused."""
     bounds = (jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32))
     return lambda params, obs: policy_mean(params, obs, bounds)
 
 
-def mean_policy_fn(obs_bounds):
-    """The clipped policy mean at raw observations, for snapshots normalised with `obs_bounds`."""
-    low, high = obs_bounds
-    return _mean_policy_fn(tuple(map(float, low)), tuple(map(float, high)))
-
-
-def evaluate_snapshots(env, obs_bounds, params, key, num_rollouts: int, snapshot_chunk: int) -> dict:
-    """Task returns of the stacked snapshot `params` on every task of `env` (common's protocol)."""
-    return common.evaluate_policies(
-        env, mean_policy_fn(obs_bounds), params, key, num_rollouts=num_rollouts, snapshot_chunk=snapshot_chunk or None
-    )
+def bounds_key(obs_bounds) -> tuple:
+    """`obs_bounds` as the (low, high) tuples of floats that `mean_policy_fn` is cached on."""
+    return tuple(tuple(map(float, b)) for b in obs_bounds)
 
 
 def evaluate_run(run_dir: str, args: Args) -> dict:
     """Evaluate a run's whole bank: writes timeline.csv/png, behaviour.csv, behaviour_map.png (and videos) into run_dir."""
     bank = common.load_bank(os.path.join(run_dir, "bank"))
-    saved = dataclasses.replace(
-        args_from_config(bank.config, os.path.join(run_dir, "bank")), num_devices=0
-    )  # evaluation runs on one device
-    env, _ = get_learner(saved)  # the training run's env object: its compiled evaluator is reused
-    policy_fn = mean_policy_fn(bank.obs_bounds)
-    results = common.evaluate_bank(
-        run_dir,
-        env,
-        bank,
-        policy_fn,
-        jax.random.PRNGKey(saved.seed),
-        args.eval_rollouts,
-        args.eval_snapshot_chunk,
-        title=f"SelMo {bank.env}",
-        novelty_threshold=args.behaviour_novelty_threshold,
-    )
+    saved = common.config_args(Args, bank.config, os.path.join(run_dir, "bank"), "selmo_mjx.py")
+    env, _ = get_learner(dataclasses.replace(saved, num_devices=0))  # the training run's env: its evaluator is reused
+    policy_fn = mean_policy_fn(*bounds_key(bank.obs_bounds))
+    key, chunk, threshold = jax.random.PRNGKey(saved.seed), args.eval_snapshot_chunk, args.behaviour_novelty_threshold
+    title = f"SelMo {bank.env}"
+    results = common.evaluate_bank(run_dir, env, bank, policy_fn, key, args.eval_rollouts, chunk, title, threshold)
     if args.capture_video:
         common.write_snapshot_videos(run_dir, env, bank, results, policy_fn, args.video_at_episodes, args.video_best_on)
     return results
 
 
+def iterations_left(args: Args, episode_length: int, episodes: int, iterations: int) -> int:
+    """Iterations to --total-episodes (or --max-iterations) from `episodes` and `iterations`, once
+    episodes are full length: tqdm's own ETA assumes this iteration's count, far too many while OP3 falls."""
+    left = math.ceil(max(args.total_episodes - episodes, 0) * episode_length / (args.num_envs * args.traj_len))
+    return min(left, max(args.max_iterations - iterations, 0)) if args.max_iterations else left
+
+
 def train(args: Args, progress: bool = True) -> str:
-    """Run (or resume) a SelMo experiment; returns the (first seed's) run directory. A resume
-    (`args.resume`) takes every field from the run's config.json except the RESUMABLE ones, which
-    come from `args` (`parse_args` gives them the run's values unless a command line sets them).
-    With --num-seeds S the seeds run side by side, one run directory, bank and checkpoint each,
-    until every seed has reached --total-episodes; each directory resumes as a one-seed run.
-    SIGINT or SIGTERM stops the run after the iteration in flight, with a checkpoint, and raises
-    common.Stopped."""
-    resuming = args.resume is not None
-    if resuming:  # every check a resume can fail, before anything is built: seconds, not a compile
-        args = common.resumed_args(args, "selmo_mjx.py", RESUMABLE)
-        step, meta = common.checkpoint_to_resume(args.resume, "selmo_mjx.py")
+    """Run (or resume) a SelMo experiment; returns the (first seed's) run directory. A resume takes
+    the run's config.json but for the RESUMABLE flags given (`parse_args`). With --num-seeds S the
+    seeds run side by side, one run directory, bank and checkpoint each, until every seed has reached
+    --total-episodes; each directory resumes as a one-seed run. SIGINT or SIGTERM stops the run after
+    the iteration in flight, with a checkpoint, and raises common.Stopped."""
+    args, step, meta = common.begin(args, "selmo_mjx.py", RESUMABLE)
+    resuming = step is not None
+    if resuming:
         common.bank_check(os.path.join(args.resume, "bank"), meta["bank_count"])
-    else:
-        common.check_run_root(args.run_root)
     validate_args(args)
     # The resolved device count goes into config.json: the replay shards fix it for resumes.
     args = dataclasses.replace(args, num_devices=parallel.num_devices(args.num_devices))
     env, learner = get_learner(args)  # unknown env / bad override -> ValueError from envs
-    # Each seed as a run of its own: its config (what a resume of its directory reads) and bank.
-    S = args.num_seeds
-    seed_args = common.per_seed(args)
+    S, seed_args = args.num_seeds, common.per_seed(args)  # each seed as a run of its own: config, bank
     run_dirs = [args.resume] if resuming else common.new_run_dirs(args, seed_args)
-    bank_paths = [os.path.join(d, "bank") for d in run_dirs]
-    k_model, k_policy = learner_steps(args)
+    banks = [os.path.join(d, "bank") for d in run_dirs]
     one_seed = (lambda ts, i: ts) if S == 1 else seed_state  # noqa: E731
-
     # Committed to the device(s) like a restored state, so a resumed run hits the same compiled code.
     keys = [jax.random.PRNGKey(a.seed) for a in seed_args]
     ts = jax.device_put(learner.init(keys[0] if S == 1 else jnp.stack(keys)), learner.sharding)
-    hosts = [
-        dict(iteration=0, episodes=0, env_steps=0, wall_time=0.0, bank_count=0, last_snapshot_episodes=-1)
-        for _ in run_dirs
-    ]
+    host = dict(iteration=0, episodes=0, env_steps=0, wall_time=0.0, bank_count=0, last_snapshot_episodes=-1)
+    hosts = [dict(host) for _ in run_dirs]
     if resuming:
         ts, hosts[0] = common.restore_checkpoint(args.resume, ts, "selmo_mjx.py", step)
-        common.bank_truncate(bank_paths[0], hosts[0]["bank_count"])  # drop snapshots taken after that checkpoint
+        common.bank_truncate(banks[0], hosts[0]["bank_count"])  # drop snapshots taken after that checkpoint
         common.write_run_config(args.resume, args)  # with the flags this resume changed, for the next one
     else:
-        for path, a in zip(bank_paths, seed_args):
+        for path, a in zip(banks, seed_args):
             common.bank_create(
                 path, args.env, env.observation_bounds, common.run_config(a), common.code_version(__file__)
             )
 
     with common.session(seed_args, run_dirs, "selmo_mjx.py", resuming, progress) as run:
-        # What an iteration takes, for eta_max and the line a stop signal prints: on a CPU the estimate
-        # until an iteration that ran the learner reports (a small run's first ones wait for data).
-        estimate = S * cpu_iteration_s(args) if jax.default_backend() == "cpu" else None
-        run.iteration_s = estimate
-        if progress:  # compiling takes ~1 min on a GPU and several on a CPU: say so before the wait
-            size = f"{args.num_envs} actors x {args.traj_len} steps, {k_model} model + {k_policy} policy steps"
-            print(
-                f"run director{'y' if S == 1 else 'ies'}: {', '.join(run_dirs)}\ncompiling one iteration ("
-                + (size if S == 1 else f"{S} seeds, each {size}")
-                + f") on {jax.devices()[0].device_kind} ...",
-                flush=True,
-            )
-            if jax.default_backend() == "cpu":  # an iteration is minutes here: say how many before the first
-                print(
-                    cpu_expectation(args, env.episode_length, hosts[0]["iteration"], hosts[0]["episodes"]), flush=True
-                )
-        iteration_fn = run.compiled(learner.iteration, ts, step=hosts[0]["iteration"])
-        if progress:
-            print(f"compiled in {run.compile_s:.0f} s", flush=True)
+        # What an iteration takes, for eta_max and a stop signal's line: on a CPU the estimate until an
+        # iteration that ran the learner reports (a small run's first ones wait for data).
+        cpu = jax.default_backend() == "cpu"
+        estimate = run.iteration_s = S * cpu_iteration_s(args) if cpu else None
+        if progress:  # on a CPU an iteration is minutes: say how many before the first
+            print(f"run director{'y' if S == 1 else 'ies'}: {', '.join(run_dirs)}", flush=True)
+            if cpu:
+                print(cpu_expectation(args, env.episode_length, hosts[0]["iteration"], hosts[0]["episodes"]))
+        k_model, k_policy = learner_steps(args)
+        size = f"{args.num_envs} actors x {args.traj_len} steps, {k_model} model + {k_policy} policy steps"
+        what = f"one iteration ({size if S == 1 else f'{S} seeds, each {size}'})"
+        iteration_fn = run.compiled(learner.iteration, ts, step=hosts[0]["iteration"], what=what)
 
         def snapshot(ts, i):
             host = hosts[i]
             params = jax.tree.map(lambda x: np.asarray(x)[None], jax.device_get(one_seed(ts, i).policy_params))
-            host["bank_count"] = common.bank_append(bank_paths[i], params, [host["episodes"]], [host["wall_time"]])
+            host["bank_count"] = common.bank_append(banks[i], params, [host["episodes"]], [host["wall_time"]])
             host["last_snapshot_episodes"] = host["episodes"]
             if args.eval_every_snapshots and (host["bank_count"] - 1) % args.eval_every_snapshots == 0:
-                # One snapshot per job (chunk 1): one compiled evaluator for the whole run.
-                res = evaluate_snapshots(
-                    env, env.observation_bounds, params, keys[i], args.eval_rollouts, snapshot_chunk=1
-                )
-                for t in env.task_names:
-                    run.writers[i].add_scalar(f"timeline/{t}_return", float(res[f"{t}_mean"][0]), host["episodes"])
-                run.writers[i].add_scalar("timeline/episode_length", float(res["length_mean"][0]), host["episodes"])
-
-        def checkpoint(ts):
-            run.checkpoint(hosts[0]["iteration"], ((one_seed(ts, i), hosts[i]) for i in range(S)))
+                # One snapshot per job: one compiled evaluator for the whole run.
+                policy_fn = mean_policy_fn(*bounds_key(env.observation_bounds))
+                res = common.evaluate_policies(env, policy_fn, params, keys[i], args.eval_rollouts, snapshot_chunk=1)
+                scalars = {f"timeline/{t}_return": res[f"{t}_mean"][0] for t in env.task_names}
+                run.add_scalars(i, {**scalars, "timeline/episode_length": res["length_mean"][0]}, host["episodes"])
 
         def episodes_done() -> int:  # the bar's count: every seed's episodes, each up to --total-episodes
             return sum(min(h["episodes"], args.total_episodes) for h in hosts)
 
-        # The bar shows at once what runs until the first iteration reports (minutes on a CPU).
-        bar = run.progress_bar(S * args.total_episodes, episodes_done(), unit="ep")
-        if hosts[0]["last_snapshot_episodes"] < 0:
-            bar.set_postfix_str(
-                "evaluating the initial policy" if args.eval_every_snapshots else "saving the initial policy"
-            )
-            for i in range(S):
-                snapshot(ts, i)  # the initial policy: episode 0 of every emergence timeline
-
-        t_invocation = time.time()
-
         def finished() -> bool:
-            return (
-                min(h["episodes"] for h in hosts) >= args.total_episodes
-                or 0 < args.max_iterations <= hosts[0]["iteration"]
-            )
+            return min(h["episodes"] for h in hosts) >= args.total_episodes or 0 < args.max_iterations <= it
 
         def done() -> bool:
             return finished() or 0 < args.stop_after_s <= time.time() - t_invocation or bool(run.stop_signal())
 
-        start_iteration = hosts[0]["iteration"]
-        learning = [0.0, 0]  # seconds and count of this invocation's iterations that ran the learner
-        bar.set_postfix_str(f"iteration {start_iteration + 1} running")
+        # The bar shows at once what runs until the first iteration reports (minutes on a CPU).
+        bar = run.progress_bar(S * args.total_episodes, episodes_done(), unit="ep")
+        if hosts[0]["last_snapshot_episodes"] < 0:
+            bar.set_postfix_str(f"{'evaluating' if args.eval_every_snapshots else 'saving'} the initial policy")
+            for i in range(S):
+                snapshot(ts, i)  # the initial policy: episode 0 of every emergence timeline
+        t_invocation, start_iteration = time.time(), hosts[0]["iteration"]
+        it, learning = start_iteration, [0.0, 0]  # seconds and count of iterations that ran the learner
+        bar.set_postfix_str(f"iteration {it + 1} running")
         run.started = True
         while not done():
             t_start = time.time()
             ts, all_metrics = iteration_fn(ts)
             all_metrics = jax.device_get(all_metrics)  # the one host round trip of an iteration
             dt = time.time() - t_start
-            for i, (host, writer) in enumerate(zip(hosts, run.writers)):
+            for i, host in enumerate(hosts):
                 metrics = all_metrics if S == 1 else {k: v[i] for k, v in all_metrics.items()}
                 host["iteration"] += 1
                 host["episodes"] += int(round(float(metrics["charts/episodes_this_iter"])))
                 host["env_steps"] += args.num_envs * args.traj_len
                 host["wall_time"] += dt
                 it = host["iteration"]
-                for k, v in metrics.items():
-                    writer.add_scalar(k, float(v), it)
-                writer.add_scalar("charts/episodes", host["episodes"], it)
-                writer.add_scalar("charts/env_steps", host["env_steps"], it)
+                metrics.update({"charts/episodes": host["episodes"], "charts/env_steps": host["env_steps"]})
+                run.add_scalars(i, metrics, it)
                 every = args.snapshot_every_episodes
                 if host["episodes"] // every > max(host["last_snapshot_episodes"], 0) // every:
                     snapshot(ts, i)
             # Each learner's own rate (their sum is neither one's), of the whole process (all seeds).
-            model_updates = float(np.sum(all_metrics["perf/model_updates"]))
-            policy_updates = float(np.sum(all_metrics["perf/policy_updates"]))
-            run.log_perf(
-                it, dt, S * args.num_envs * args.traj_len, model_updates=model_updates, policy_updates=policy_updates
-            )
+            updates = {k: float(np.sum(all_metrics[f"perf/{k}"])) for k in ("model_updates", "policy_updates")}
+            run.log_perf(it, dt, S * args.num_envs * args.traj_len, **updates)
             if run.checkpoint_due(it) and not done():
-                checkpoint(ts)
+                run.checkpoint(it, ((one_seed(ts, i), hosts[i]) for i in range(S)))
             bar.update(episodes_done() - bar.n)
-            if model_updates:
+            if updates["model_updates"]:
                 learning = [learning[0] + dt, learning[1] + 1]
             run.iteration_s = learning[0] / learning[1] if learning[1] else estimate or dt
-            # tqdm's ETA assumes this iteration's episode count, far too many while OP3 still falls;
-            # the bound assumes full-length episodes from now on.
-            iterations_left = math.ceil(
-                max(args.total_episodes - min(h["episodes"] for h in hosts), 0)
-                * env.episode_length
-                / (args.num_envs * args.traj_len)
-            )
+            left = iterations_left(args, env.episode_length, min(h["episodes"] for h in hosts), it)
             first = all_metrics if S == 1 else {k: v[0] for k, v in all_metrics.items()}
             bar.set_postfix(
                 it=it,
                 ep_len=f"{float(first['charts/episode_length']):.0f}",
                 r_cur=f"{float(first['curiosity/reward_mean']):.3f}",
                 sps=f"{S * args.num_envs * args.traj_len / dt:.0f}",
-                ups=f"{model_updates / dt:.0f}+{policy_updates / dt:.0f}",
-                eta_max=bar.format_interval(iterations_left * run.iteration_s),
+                ups=f"{updates['model_updates'] / dt:.0f}+{updates['policy_updates'] / dt:.0f}",
+                eta_max=bar.format_interval(left * run.iteration_s),
             )
-        if hosts[0]["iteration"] != start_iteration or not resuming:
-            checkpoint(ts)
-    run.raise_if_stopped(hosts[0]["iteration"])
+        if it != start_iteration or not resuming:
+            run.checkpoint(it, ((one_seed(ts, i), hosts[i]) for i in range(S)))
+    run.raise_if_stopped(it)
     if args.evaluate_at_end and finished():  # a --stop-after-s chunk of a longer run is not the end
         for run_dir, a in zip(run_dirs, seed_args):
             evaluate_run(run_dir, a)
@@ -1361,55 +1130,34 @@ QUICK_LOOK_ENVS = {"jaco": 32}
 def cpu_iteration_s(args: Args) -> float:
     """What an iteration of `args` takes on 2 CPU cores (`common.cpu_iteration_s`)."""
     k_model, k_policy = learner_steps(args)
-    return common.cpu_iteration_s(
-        args.env,
-        args.num_envs,
-        args.traj_len,
-        args.batch_size,
-        [(k_model, args.model_replay_size), (k_policy, args.policy_replay_size)],
-    )
+    replays = [(k_model, args.model_replay_size), (k_policy, args.policy_replay_size)]
+    return common.cpu_iteration_s(args.env, args.num_envs, args.traj_len, args.batch_size, replays)
 
 
 def cpu_expectation(args: Args, episode_length: int, iterations_done: int = 0, episodes_done: int = 0) -> str:
-    """Two lines, printed before compiling on a CPU: what an iteration and the rest of the run
-    (to --total-episodes or --max-iterations) will take (`cpu_iteration_s`), and the flags of a
-    quick look."""
-    iterations = math.ceil(
-        max(args.total_episodes - episodes_done, 0) * episode_length / (args.num_envs * args.traj_len)
-    )
-    if args.max_iterations:
-        iterations = min(iterations, max(args.max_iterations - iterations_done, 0))
+    """Two lines, printed before compiling on a CPU: what an iteration and the rest of the run will
+    take (`cpu_iteration_s`), and the flags of a quick look (`common.cpu_expectation`)."""
     quick = {**QUICK_LOOK, "num_envs": QUICK_LOOK_ENVS.get(args.env, QUICK_LOOK["num_envs"])}
-    hang = (
-        "; JACO above 64 envs has hung on 2 cores (docs/troubleshooting.md)"
-        if args.env == "jaco" and args.num_envs > 64
-        else ""
-    )
+    hang = args.env == "jaco" and args.num_envs > 64
     return common.cpu_expectation(
         f"selmo_mjx.py --env {args.env}",
-        iterations,
+        iterations_left(args, episode_length, episodes_done, iterations_done),
         quick,
-        hang,
+        "; JACO above 64 envs has hung on 2 cores (docs/troubleshooting.md)" if hang else "",
         iteration_s=cpu_iteration_s(args),
         quick_iteration_s=cpu_iteration_s(Args(env=args.env, **quick)),
     )
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
-    """The command line (`parse_args`): a run, its resume, or --evaluate; bad input, a full disk
-    or a stop signal end it with one line (`common.run_command`)."""
+    """The command line (`parse_args`): a run, its resume, or --evaluate; bad input, a full disk or a
+    stop signal end it with one line (`common.run_command`)."""
 
     def run() -> Optional[str]:
         args = parse_args(argv)
         if args.gpu_command_buffers == "loops":  # read when JAX makes its GPU client, after this
             envs.add_xla_flag("--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL")
-        if args.capture_video and "MUJOCO_GL" not in os.environ:
-            os.environ["MUJOCO_GL"] = "egl"  # headless rendering
-        if args.capture_video:
-            common.require_video_writer()
-            common.require_offscreen_gl()
-        if args.track:
-            common.require_wandb()
+        common.prepare_capture(args.capture_video)
         if args.evaluate is None:
             return train(args)
         unused = [f.name for f in dataclasses.fields(Args) if f.name not in EVAL_FLAGS]
@@ -1417,7 +1165,6 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
             print(f"selmo_mjx.py: {line}", file=sys.stderr)
         validate_args(args)
         evaluate_run(args.evaluate, args)
-        return None
 
     run_dir = common.run_command("selmo_mjx.py", run)
     if run_dir is not None:

@@ -59,6 +59,7 @@ from common.cli import (
     check_run_root,
     check_seeds_and_replay,
     config_args,
+    parse_env_config,
     flag,
     flag_text,
     ignored_flags,
@@ -71,7 +72,16 @@ from common.cli import (
     run_config,
     write_run_config,
 )
-from common.evaluate import episode_end, evaluate_bank, evaluate_policies, log_learning_curves, rollout, take_snapshot
+from common.evaluate import (
+    BANK_EVAL_FLAGS,
+    BankEvalArgs,
+    episode_end,
+    evaluate_bank,
+    evaluate_policies,
+    log_learning_curves,
+    rollout,
+    take_snapshot,
+)
 from common.io import (
     BEHAVIOUR_CSV,
     BEHAVIOUR_MAP_PNG,
@@ -113,6 +123,7 @@ from common.run import (
     NOT_COMPUTATION,
     RUN_FLAGS,
     RunArgs,
+    begin,
     cached_per_computation,
     checkpoint_due,
     compiled,
@@ -133,6 +144,7 @@ from common.run import (
 from common.video import (
     montage,
     offscreen_gl_problem,
+    prepare_capture,
     require_offscreen_gl,
     require_video_writer,
     rollout_frames,

@@ -297,3 +297,17 @@ def run_command(script: str, run: Callable[[], Any]) -> Any:
     except KeyboardInterrupt:
         print(f"{script}: interrupted (Ctrl-C); the checkpoints written so far are intact", file=sys.stderr, flush=True)
         os._exit(130)
+
+
+def parse_env_config(items: Sequence[str]) -> dict:
+    """{key: value} of KEY=VALUE strings, each value read as JSON (a bare word stays a string)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--env-config {item!r} is not KEY=VALUE (e.g. wide_observation_bounds=true)")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out

@@ -16,9 +16,10 @@ replays one episode of one snapshot (for videos).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
-from typing import Any, Callable, Sequence, Mapping
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -36,6 +37,32 @@ from common.io import (
     write_timeline_csv,
 )
 from common.plots import plot_behaviour_map, plot_timeline
+
+
+@dataclasses.dataclass
+class BankEvalArgs:
+    """The flags of a bank's evaluation (paper Figs 3, 4), for a script's Args (tyro keeps them flat)."""
+
+    evaluate: Optional[str] = None
+    """Evaluate the bank of this run directory (timeline.csv/png, behaviour map, videos) instead of training."""
+    evaluate_at_end: bool = True
+    """Evaluate the whole bank when training ends (as --evaluate does)."""
+    eval_snapshot_chunk: int = 0
+    """Snapshots evaluated per batched job; 0 = the whole bank in one job (set e.g. 8 on a CPU)."""
+    eval_every_snapshots: int = 10
+    """During training, evaluate every this-many-th snapshot into TensorBoard's `timeline/`; 0 = off."""
+    capture_video: bool = False
+    """Write mp4s of chosen snapshots and a montage into the run's `videos/` (headless: MUJOCO_GL=egl or osmesa)."""
+    video_at_episodes: tuple[int, ...] = ()
+    """Snapshots to film by episode count (nearest); with --video-best-on empty too: first, middle, last."""
+    video_best_on: tuple[str, ...] = ()
+    """Also film the snapshot with the best mean return on each of these tasks."""
+    behaviour_novelty_threshold: float = NOVELTY_THRESHOLD
+    """A snapshot whose behaviour lies farther than this from every earlier one starts a phase (RMS z-score; `common.segment_phases`)."""
+
+
+BANK_EVAL_FLAGS = tuple(f.name for f in dataclasses.fields(BankEvalArgs))
+"""They change what is evaluated or filmed, never the training computation."""
 
 
 def take_snapshot(stacked_params: Any, index: int) -> Any:

@@ -2,12 +2,13 @@
 script's loop body (its iteration, metrics, snapshots and evaluation cadence) stays in the script.
 
     class Args(RunArgs)                     the shared run, checkpoint and evaluation flags (flat)
+    args, step, meta = begin(args, script, RESUMABLE)   a resume's config and checkpoint, checked first
     new_run_dirs(args, seed_args)           one run directory per seed, each with its config.json
     @cached_per_computation(NOT_COMPUTATION)   one build of a script's learner per config and process
     with session(seed_args, run_dirs, script, resuming) as run:
-        step = run.compiled(learner.iteration, ts, step=...)   compiled once per process, timed
+        step = run.compiled(learner.iteration, ts, step=..., what=...)   compiled once per process, timed
         bar = run.progress_bar(total, initial, unit="ep")
-        run.started = True; while ...: ts, metrics = step(ts); log; run.log_perf(...)
+        run.started = True; while ...: ts, metrics = step(ts); run.add_scalars(i, metrics, it); run.log_perf(...)
             if run.checkpoint_due(it): run.checkpoint(it, [(state, meta), ...])
     run.raise_if_stopped(iteration)
 
@@ -31,8 +32,8 @@ import sys
 import time
 from typing import Any, Callable, Iterable, Optional, Sequence
 
-from common.checkpoint import save_checkpoint
-from common.cli import Stopped, write_run_config
+from common.checkpoint import checkpoint_to_resume, save_checkpoint
+from common.cli import Stopped, check_run_root, resumed_args, write_run_config
 from common.logs import THIRD_PARTY_LOG, quiet_third_party
 
 CHECKPOINT_EVERY_S = 600.0
@@ -57,7 +58,7 @@ class RunArgs:
     wandb_entity: Optional[str] = None
     """W&B entity (team)."""
     resume: Optional[str] = None
-    """Run directory to continue exactly, with its own config (the script's RESUMABLE flags may change)."""
+    """Run directory to continue exactly, with its own config; of the flags given, only the run length (--total-*, --max-iterations, --stop-after-s), --checkpoint-every(-s), --track, --wandb-* and the evaluation and video flags change it."""
     checkpoint_every: int = 50
     """Iterations between full-state checkpoints (0: only at the end); the two newest are kept."""
     checkpoint_every_s: float = CHECKPOINT_EVERY_S
@@ -70,6 +71,17 @@ RUN_FLAGS = ("checkpoint_every", "checkpoint_every_s", "track", "wandb_project_n
 """The shared flags a resume may change (with each script's run length)."""
 NOT_COMPUTATION = ("exp_name", "seed", "run_root", "resume", *RUN_FLAGS)
 """The shared flags that change nothing a compiled function computes."""
+
+
+def begin(args: Any, script: str, resumable: Sequence[str]) -> tuple[Any, Optional[int], Optional[dict]]:
+    """(args, step, meta) after every check a run's start can fail before anything is built (seconds,
+    not a compile): for --resume, the run's config with the `resumable` flags given, and the step
+    and meta of the checkpoint it continues from; for a new run, a usable --run-root (None, None)."""
+    if args.resume is None:
+        check_run_root(args.run_root)
+        return args, None, None
+    args = resumed_args(args, script, resumable)
+    return (args, *checkpoint_to_resume(args.resume, script))
 
 
 def per_seed(args: Any) -> list:
@@ -163,14 +175,27 @@ class Run:
         self.stop_signal: Callable[[], int] = lambda: 0  # the signal that asked the run to stop, or 0
         self._last_checkpoint = time.time()
 
-    def compiled(self, jitted: Any, *example: Any, step: int) -> Callable:
-        """`compiled(jitted, *example)`, its seconds logged as perf/compile_s at `step`."""
+    def compiled(self, jitted: Any, *example: Any, step: int, what: str = "") -> Callable:
+        """`compiled(jitted, *example)`, its seconds logged as perf/compile_s at `step`; with
+        `progress`, "compiling WHAT on DEVICE ..." and its time printed around it when `what` is given."""
+        import jax
+
+        say = bool(what) and self.progress
+        if say:  # compiling takes ~1 min on a GPU and several on a CPU: say so before the wait
+            print(f"compiling {what} on {jax.devices()[0].device_kind} ...", flush=True)
         t0 = time.time()
         fn = compiled(jitted, *example)
         self.compile_s = time.time() - t0
+        if say:
+            print(f"compiled in {self.compile_s:.0f} s", flush=True)
         for w in self.writers:
             w.add_scalar("perf/compile_s", self.compile_s, step)
         return fn
+
+    def add_scalars(self, i: int, scalars: dict, step: int) -> None:
+        """Every scalar of `scalars` at `step` in run directory i's TensorBoard log."""
+        for k, v in scalars.items():
+            self.writers[i].add_scalar(k, float(v), step)
 
     def progress_bar(self, total: int, initial: int, **tqdm_kw):
         """The progress bar (none without `progress`), redrawn every 10 s while the run lasts."""

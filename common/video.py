@@ -271,3 +271,12 @@ def write_snapshot_videos(
         paths.append(path)
         print(f"video: {path}")
     return paths
+
+
+def prepare_capture(capture_video: bool) -> None:
+    """For --capture-video: headless rendering (MUJOCO_GL=egl unless set), and one line before
+    training where the mp4 writer or the offscreen GL it needs is missing."""
+    if capture_video:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        require_video_writer()
+        require_offscreen_gl()

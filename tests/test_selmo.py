@@ -579,7 +579,8 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
     episodes, results = common.read_timeline_csv(os.path.join(full, common.TIMELINE_CSV))
     np.testing.assert_array_equal(episodes, bank.episodes)
     second = jax.tree.map(lambda x: x[1:2], bank.params)  # snapshot 1 alone, same protocol
-    alone = S.evaluate_snapshots(env, bank.obs_bounds, second, jax.random.PRNGKey(args.seed), 2, 1)
+    policy_fn = S.mean_policy_fn(*S.bounds_key(bank.obs_bounds))
+    alone = common.evaluate_policies(env, policy_fn, second, jax.random.PRNGKey(args.seed), 2, snapshot_chunk=1)
     for t in env.task_names:
         assert results[f"{t}_mean"].shape == (len(bank),)
         np.testing.assert_allclose(results[f"{t}_mean"][1], alone[f"{t}_mean"][0], rtol=1e-5, atol=1e-6)
@@ -993,7 +994,7 @@ def test_bad_input_is_one_clear_line(tmp_path):
     with pytest.raises(SystemExit, match="--reward-exclude touch: not an observation group of op3; groups: joints_pos"):
         S.main(["--reward-exclude", "touch", "--run-root", str(tmp_path)])
     assert os.listdir(tmp_path) == []  # every refusal came before a run directory was made
-    assert S.parse_env_config(["wide_observation_bounds=true", "sim_dt=0.005", "name=x"]) == dict(
+    assert common.parse_env_config(["wide_observation_bounds=true", "sim_dt=0.005", "name=x"]) == dict(
         wide_observation_bounds=True, sim_dt=0.005, name="x"
     )
     assert S.learner_steps(S.Args()) == (512, 512)  # default ratio: 1024 envs * 32 / 64
