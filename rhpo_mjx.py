@@ -25,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import sys
 import time
@@ -789,7 +788,7 @@ class Learner(NamedTuple):
 @common.cached_per_computation(NOT_COMPUTATION)
 def get_learner(args: Args, spec: Spec):
     """(env, Learner) of `args` and the skills' `spec`, built once per process for each computation config."""
-    env = make_env(args)
+    env = common.make_env(args)
     if args.task not in env.task_names:
         raise ValueError(f"unknown task {args.task!r} for env {args.env!r}; its tasks: {env.task_names}")
     return env, make_learner(args, env, spec)
@@ -980,7 +979,7 @@ def bank_behaviour(path: str, bank: common.Bank, args: Args) -> np.ndarray:
         return jnp.clip(snapshot_apply(params, obs, bounds, *scales)[0], -1.0, 1.0)
 
     return common.evaluate_policies(
-        make_env(args),
+        common.make_env(args),
         policy,
         bank.params,
         jax.random.PRNGKey(int(cfg.get("seed", 1))),
@@ -1080,11 +1079,6 @@ def validate_args(args: Args) -> None:
             raise ValueError(f"--{phase} interval must satisfy 0 <= lo < hi, got ({lo}, {hi})")
 
 
-def make_env(args: Args):
-    overrides = {} if args.episode_length is None else {"episode_length": args.episode_length}
-    return envs.make(args.env, **overrides)
-
-
 def make_spec(args: Args, env, skills: Skills) -> Spec:
     low, high = env.observation_bounds
     shapes = ()
@@ -1116,6 +1110,19 @@ SKILLS_JSON = "skills.json"
 """The skills a run was started with (bank, phase, positions, episodes, digest), in its run directory."""
 
 
+def write_skills(run_dir: str, skills: Skills, args: Args) -> None:
+    """`run_dir`/SKILLS_JSON: the bank, phase, interval, bank positions, episodes and digest of `skills`."""
+    record = dict(
+        bank=skills.bank_path and os.path.abspath(skills.bank_path),
+        phase=args.phase,
+        interval=phase_interval(args),
+        indices=list(skills.indices),
+        episodes=list(skills.episodes),
+        digest=_tree_digest(skills.params),
+    )
+    common.atomic_write_text(os.path.join(run_dir, SKILLS_JSON), json.dumps(record, indent=2))
+
+
 def check_skills(run_dir: str, skills: Skills) -> None:
     """Refuses (one line) to resume `run_dir` with skills other than those its SKILLS_JSON records,
     before anything is built: the bank changed or moved since the run started."""
@@ -1130,12 +1137,6 @@ def check_skills(run_dir: str, skills: Skills) -> None:
             f"the bank's snapshots {list(skills.indices)} differ from the skills {run_dir} was trained "
             f"with ({SKILLS_JSON}; bank changed or moved?)"
         )
-
-
-def seed_state(ts: TrainState, i: int, num_envs: int) -> TrainState:
-    """Seed i of a several-seed state, shaped as a one-seed state (what its checkpoint holds)."""
-    env_state = jax.tree.map(lambda x: x[i * num_envs : (i + 1) * num_envs], ts.env_state)
-    return jax.tree.map(lambda x: x[i : i + 1], ts._replace(env_state=None))._replace(env_state=env_state)
 
 
 def stack_skills(skills: Sequence[Skills]):
@@ -1155,33 +1156,18 @@ def ignored(args: Args) -> list[str]:
     notes = common.ignored_flags(
         args, PHASE_IGNORES[args.phase], why.get(args.phase, f"--phase {args.phase} draws from --{args.phase}")
     )
-    if args.learning_starts > args.replay_size:
-        notes.append(
-            f"--learning-starts {args.learning_starts} exceeds --replay-size {args.replay_size}: the learner "
-            "starts once the replay is full"
-        )
-    return notes
+    return notes + common.learning_starts_note(args)
 
 
 def train(args: Args, progress: bool = True) -> str:
-    """Run (or resume) an RHPO experiment; returns its (first seed's) run directory. A resume
-    (`args.resume`) takes every field from the run's config.json except the RESUMABLE ones, which
-    come from `args` (`parse_args` gives them the run's values unless a command line sets them).
-    SIGINT or SIGTERM stops the run after the iteration in flight, with a checkpoint, and raises
-    common.Stopped."""
-    resuming = args.resume is not None
-    if resuming:  # every check a resume can fail, before anything is built: seconds, not a compile
-        args = common.resumed_args(args, "rhpo_mjx.py", RESUMABLE)
-        step, _ = common.checkpoint_to_resume(args.resume, "rhpo_mjx.py")
-    else:
-        common.check_run_root(args.run_root)
+    """Run (or resume: `args.resume`, whose config.json gives all but the RESUMABLE fields) an RHPO
+    experiment; returns its (first seed's) run directory. SIGINT or SIGTERM stops the run after the
+    iteration in flight, with a checkpoint, and raises common.Stopped."""
     if args.exp_name is None:
         args = dataclasses.replace(args, exp_name=f"rhpo_{args.phase}")
-    validate_args(args)
-    if not resuming:
-        for line in ignored(args):
-            print(f"rhpo_mjx.py: {line}", file=sys.stderr)
-    env = make_env(args)  # unknown env / bad override -> ValueError
+    args, step = common.start_run(args, "rhpo_mjx.py", RESUMABLE, validate_args, ignored)
+    resuming = args.resume is not None
+    env = common.make_env(args)  # unknown env / bad override -> ValueError
     # Each seed as a run of its own: its config (what a resume of its directory reads) and skills.
     seed_args = common.per_seed(args)
     if args.phase == "auto":  # the same skills for every seed: chosen (maybe evaluating the bank) once
@@ -1190,40 +1176,13 @@ def train(args: Args, progress: bool = True) -> str:
         skills = [load_skills(a, env.observation_size, env.action_size) for a in seed_args]
     if resuming:
         check_skills(args.resume, skills[0])
-    spec = make_spec(args, env, skills[0])
-    env, learner = get_learner(args, spec)
+    env, learner = get_learner(args, make_spec(args, env, skills[0]))
     run_dirs = [args.resume] if resuming else common.new_run_dirs(args, seed_args)
     if not resuming:
         for run_dir, sk in zip(run_dirs, skills):
-            common.atomic_write_text(
-                os.path.join(run_dir, SKILLS_JSON),
-                json.dumps(
-                    dict(
-                        bank=sk.bank_path and os.path.abspath(sk.bank_path),
-                        phase=args.phase,
-                        interval=phase_interval(args),
-                        indices=list(sk.indices),
-                        episodes=list(sk.episodes),
-                        digest=_tree_digest(sk.params),
-                    ),
-                    indent=2,
-                ),
-            )
-
+            write_skills(run_dir, sk, args)
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
-    ts = learner.init(keys, stack_skills(skills))
-    host = dict(
-        iteration=0,
-        env_steps=0,
-        wall_time=0.0,
-        episodes=[0] * args.num_seeds,
-        rows=[[] for _ in seed_args],
-        eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 7)).tolist(),
-    )
-    if resuming:
-        ts, saved = common.restore_checkpoint(run_dirs[0], ts, "rhpo_mjx.py", step)
-        host.update(saved, episodes=[saved["episodes"]], rows=[saved["rows"]])
-        common.write_run_config(run_dirs[0], args)  # with the flags this resume changed, for the next one
+    ts, host = common.curve_state(args, learner.init(keys, stack_skills(skills)), "rhpo_mjx.py", step, eval_salt=7)
 
     with common.session(seed_args, run_dirs, "rhpo_mjx.py", resuming, progress) as run:
         if not resuming:
@@ -1231,84 +1190,36 @@ def train(args: Args, progress: bool = True) -> str:
                 w.add_text(
                     "skills", f"phase {args.phase}, bank positions {list(sk.indices)}, episodes {list(sk.episodes)}"
                 )
-        steps_per_iter = args.num_envs * args.traj_len  # per seed
-        total_iters = math.ceil(args.total_env_steps / steps_per_iter)
         iteration_fn = run.compiled(learner.iteration, ts, step=host["iteration"])
         for run_dir, sk in zip(run_dirs, skills):
             print(f"run {run_dir}: phase {args.phase}, skills at episodes {list(sk.episodes)}", file=sys.stderr)
-        print(
-            f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, {learner.learner_steps} learner "
-            f"steps per seed and iteration, {total_iters} iterations",
-            file=sys.stderr,
-        )
-
-        def evaluate(ts):
-            key, k_eval = jax.random.split(jnp.asarray(host["eval_key"], jnp.uint32))
-            host["eval_key"] = np.asarray(key).tolist()
-            res = common.evaluate_policies(
-                env, learner.eval_policy, {"params": ts.params, "frozen": ts.frozen}, k_eval, args.eval_rollouts
-            )
-            common.log_learning_curves(
-                run_dirs,
-                run.writers,
-                host["rows"],
-                res,
-                args.task,
-                env.task_names,
-                host["env_steps"],
-                host["episodes"],
-                host["wall_time"],
-            )
-            return float(np.mean(res[f"{args.task}_mean"]))
-
-        def checkpoint(it):
-            run.checkpoint(
-                it,
-                (
-                    (seed_state(ts, i, args.num_envs), dict(host, episodes=host["episodes"][i], rows=host["rows"][i]))
-                    for i in range(len(run_dirs))
-                ),
-            )
-
+        steps, total, bar = common.env_step_progress(run, host, f"{learner.learner_steps} learner steps")
         start_iteration = host["iteration"]
-        bar = run.progress_bar(
-            total_iters * steps_per_iter * args.num_seeds,
-            min(host["iteration"], total_iters) * steps_per_iter * args.num_seeds,
-            unit="step",
-            unit_scale=True,
-        )
         last_return = host["rows"][0][-1]["eval_return_mean"] if host["rows"][0] else None
         run.started = True
-        while host["iteration"] < total_iters and not run.stop_signal():
+        while host["iteration"] < total and not run.stop_signal():
             t_start = time.time()
             ts, metrics = iteration_fn(ts)
             metrics = jax.device_get(metrics)  # the one host round trip of an iteration
             dt = time.time() - t_start
-            run.iteration_s = dt
-            host["iteration"] += 1
-            host["env_steps"] += steps_per_iter
-            host["wall_time"] += dt
-            it, x = host["iteration"], host["env_steps"]
-            updates = float(np.sum(metrics["perf/learner_updates"]))  # all seeds'
+            it, x = common.count_iteration(host, steps, dt)
             for i, w in enumerate(run.writers):
                 host["episodes"][i] += int(round(float(metrics["charts/episodes_this_iter"][i])))
                 for k, v in metrics.items():
                     w.add_scalar(k, float(v[i]), x)
                 w.add_scalar("charts/episodes", host["episodes"][i], x)
-            run.log_perf(x, dt, steps_per_iter * args.num_seeds, updates=updates)
-            if common.eval_due(x, steps_per_iter, args.eval_every, it, total_iters):
-                last_return = evaluate(ts)
-            if run.checkpoint_due(it) and it < total_iters and not run.stop_signal():
-                checkpoint(it)
-            bar.update(steps_per_iter * args.num_seeds)
-            bar.set_postfix(
-                sps=f"{steps_per_iter * args.num_seeds / dt:.0f}",
-                ups=f"{updates / dt:.1f}",
-                ep=host["episodes"][0],
-                ret="-" if last_return is None else f"{last_return:.1f}",
-            )
+            if common.eval_due(x, steps, args.eval_every, it, total):
+                policies = {"params": ts.params, "frozen": ts.frozen}
+                last_return = common.evaluate_seeds(
+                    run, host, env, learner.eval_policy, policies, args.task, env.task_names
+                )
+            updates = float(np.sum(metrics["perf/learner_updates"]))  # all seeds'
+            ret = "-" if last_return is None else f"{last_return:.1f}"
+            common.show_progress(run, bar, host, steps, dt, updates, ret=ret)
+            if run.checkpoint_due(it) and it < total and not run.stop_signal():
+                run.checkpoint(it, common.seed_checkpoints(ts, host, args.num_envs))
         if host["iteration"] != start_iteration or not resuming:
-            checkpoint(host["iteration"])
+            run.checkpoint(host["iteration"], common.seed_checkpoints(ts, host, args.num_envs))
     run.raise_if_stopped(host["iteration"])
     return run_dirs[0]
 

@@ -21,7 +21,6 @@ optimisers; the MPO, Retrace and Gaussian pieces copy selmo_mjx.py's (tests/test
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 import time
 import warnings
@@ -154,7 +153,6 @@ import envs  # noqa: E402
 import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 
@@ -756,7 +754,7 @@ def make_learner(args: Args, env) -> Learner:
 @common.cached_per_computation(NOT_COMPUTATION)
 def get_learner(args: Args):
     """(env, Learner) of `args`, built once per process for each computation config."""
-    env = make_env(args)
+    env = common.make_env(args)
     return env, make_learner(args, env)
 
 
@@ -803,11 +801,6 @@ def validate_args(args: Args) -> None:
     common.check_seeds_and_replay(args)
 
 
-def make_env(args: Args):
-    overrides = {"episode_length": args.episode_length} if args.episode_length else {}
-    return envs.make(args.env, **overrides)
-
-
 def make_spec(args: Args, env) -> Spec:
     intentions = (args.task,) + tuple(args.aux)
     missing = [t for t in intentions if t not in env.task_names]
@@ -816,12 +809,6 @@ def make_spec(args: Args, env) -> Spec:
     if len(set(intentions)) != len(intentions):
         raise ValueError(f"intentions must be distinct, got {intentions}")
     return Spec(env.observation_size, env.action_size, intentions, env.episode_length)
-
-
-def seed_state(state, i: int, num_envs: int):
-    """Seed i of a several-seed state, shaped as a one-seed state (what its checkpoint holds)."""
-    rest = jax.tree.map(lambda x: x[i : i + 1], {k: v for k, v in state.items() if k != "env"})
-    return {**rest, "env": jax.tree.map(lambda x: x[i * num_envs : (i + 1) * num_envs], state["env"])}
 
 
 def ignored(args: Args) -> list[str]:
@@ -837,12 +824,7 @@ def ignored(args: Args) -> list[str]:
         ("samples_per_insert",) if args.learner_steps else (),
         f"--learner-steps {args.learner_steps} sets the learner steps",
     )
-    if args.learning_starts > args.replay_size:
-        notes.append(
-            f"--learning-starts {args.learning_starts} exceeds --replay-size {args.replay_size}: the learner "
-            "starts once the replay is full"
-        )
-    return notes
+    return notes + common.learning_starts_note(args)
 
 
 def learns(args: Args, iteration: int) -> bool:
@@ -853,85 +835,37 @@ def learns(args: Args, iteration: int) -> bool:
 
 
 def train(args: Args, progress: bool = True) -> str:
-    """Runs (or resumes) an experiment; returns its (first seed's) run directory. A resume
-    (`args.resume`) takes every field from the run's config.json except the RESUMABLE ones, which
-    come from `args` (`parse_args` gives them the run's values unless a command line sets them).
-    SIGINT or SIGTERM stops the run after the iteration in flight, with a checkpoint, and raises
-    common.Stopped."""
+    """Runs (or resumes: `args.resume`, whose config.json gives all but the RESUMABLE fields) an
+    experiment; returns its (first seed's) run directory. SIGINT or SIGTERM stops the run after the
+    iteration in flight, with a checkpoint, and raises common.Stopped."""
+    args, step = common.start_run(args, "sacx_mjx.py", RESUMABLE, validate_args, ignored)
     resuming = args.resume is not None
-    if resuming:  # every check a resume can fail, before anything is built: seconds, not a compile
-        args = common.resumed_args(args, "sacx_mjx.py", RESUMABLE)
-        step, _ = common.checkpoint_to_resume(args.resume, "sacx_mjx.py")
-    else:
-        common.check_run_root(args.run_root)
-    validate_args(args)
-    if not resuming:
-        for line in ignored(args):
-            print(f"sacx_mjx.py: {line}", file=sys.stderr)
     env, learner = get_learner(args)  # unknown env or task -> ValueError, before a run directory is made
     spec, k = learner.spec, learner.learner_steps
     # Each seed as a run of its own: the config its directory records (and a resume of it reads).
     seed_args = common.per_seed(args)
     run_dirs = [args.resume] if resuming else common.new_run_dirs(args, seed_args)
-    steps_per_iter = args.num_envs * args.traj_len  # per seed
-    total_iters = math.ceil(args.total_env_steps / steps_per_iter)
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
-    host = dict(
-        iteration=0,
-        env_steps=0,
-        wall_time=0.0,
-        episodes=[0] * args.num_seeds,
-        rows=[[] for _ in seed_args],
-        eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 12345)).tolist(),
-    )
-    if resuming:  # the template is shapes only: no second replay on the device
-        state, saved = common.restore_checkpoint(run_dirs[0], jax.eval_shape(learner.init, keys), "sacx_mjx.py", step)
-        host.update(saved, episodes=[saved["episodes"]], rows=[saved["rows"]])
-        common.write_run_config(run_dirs[0], args)  # with the flags this resume changed, for the next one
-    else:  # committed to the device like a restored state, so that a resumed run hits the same compiled code
-        state = jax.device_put(learner.init(keys), jax.devices()[0])
+    # A resume's template is shapes only (no second replay on the device); a new state is committed to
+    # the device like a restored one, so that a resumed run hits the same compiled code.
+    state = jax.eval_shape(learner.init, keys) if resuming else jax.device_put(learner.init(keys), jax.devices()[0])
+    state, host = common.curve_state(args, state, "sacx_mjx.py", step, eval_salt=12345)
 
     with common.session(seed_args, run_dirs, "sacx_mjx.py", resuming, progress) as run:
         iteration_fn = run.compiled(learner.iteration, state, jnp.asarray(True), step=host["iteration"])
         for run_dir in run_dirs:
             print(f"run {run_dir}: intentions {spec.intentions}", file=sys.stderr)
-        print(
-            f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, K={k} learner steps per seed and "
-            f"iteration, {total_iters} iterations",
-            file=sys.stderr,
-        )
-
-        def checkpoint(it):
-            run.checkpoint(
-                it,
-                (
-                    (
-                        seed_state(state, i, args.num_envs),
-                        dict(host, episodes=host["episodes"][i], rows=host["rows"][i]),
-                    )
-                    for i in range(len(run_dirs))
-                ),
-            )
-
+        steps, total, bar = common.env_step_progress(run, host, f"K={k} learner steps")
         start_iteration = host["iteration"]
-        bar = run.progress_bar(
-            total_iters * steps_per_iter * args.num_seeds,
-            host["iteration"] * steps_per_iter * args.num_seeds,
-            unit="step",
-        )
         learner_names = ("q/", "retrace", "rho/", "critic", "policy", "mpo/", "losses/")
         run.started = True
-        while host["iteration"] < total_iters and not run.stop_signal():
+        while host["iteration"] < total and not run.stop_signal():
             t0 = time.time()
             do_learn = learns(args, host["iteration"])
             state, metrics = iteration_fn(state, jnp.asarray(do_learn))
             metrics = jax.device_get(metrics)
             dt = time.time() - t0
-            run.iteration_s = dt
-            host["iteration"] += 1
-            host["env_steps"] += steps_per_iter
-            host["wall_time"] += dt
-            it, x = host["iteration"], host["env_steps"]
+            it, x = common.count_iteration(host, steps, dt)
             for i, w in enumerate(run.writers):
                 host["episodes"][i] += int(metrics["episodes"][i])
                 for name, value in metrics.items():
@@ -940,33 +874,15 @@ def train(args: Args, progress: bool = True) -> str:
                     ):
                         continue  # nothing learned / no episode finished in this iteration
                     w.add_scalar(f"train/{name}" if "/" not in name else name, float(value[i]), x)
-            updates = k * args.num_seeds if do_learn else 0.0
-            run.log_perf(x, dt, steps_per_iter * args.num_seeds, updates=updates)
-            bar.update(steps_per_iter * args.num_seeds)
-            bar.set_postfix(
-                sps=f"{steps_per_iter * args.num_seeds / dt:.0f}", ups=f"{updates / dt:.1f}", ep=host["episodes"][0]
-            )
-            if common.eval_due(x, steps_per_iter, args.eval_every, it, total_iters):
-                key, k_e = jax.random.split(jnp.asarray(host["eval_key"], jnp.uint32))
-                host["eval_key"] = np.asarray(key).tolist()
-                res = common.evaluate_policies(
-                    env, learner.eval_policy, state["mpo"]["policy"], k_e, args.eval_rollouts
+            if common.eval_due(x, steps, args.eval_every, it, total):
+                common.evaluate_seeds(
+                    run, host, env, learner.eval_policy, state["mpo"]["policy"], args.task, spec.intentions
                 )
-                common.log_learning_curves(
-                    run_dirs,
-                    run.writers,
-                    host["rows"],
-                    res,
-                    args.task,
-                    spec.intentions,
-                    x,
-                    host["episodes"],
-                    host["wall_time"],
-                )
-            if (run.checkpoint_due(it) or it == total_iters) and not run.stop_signal():
-                checkpoint(it)
-        if run.stop_signal() and (host["iteration"] != start_iteration or not resuming):
-            checkpoint(host["iteration"])
+            common.show_progress(run, bar, host, steps, dt, k * args.num_seeds if do_learn else 0.0)
+            if run.checkpoint_due(it) and it < total and not run.stop_signal():
+                run.checkpoint(it, common.seed_checkpoints(state, host, args.num_envs))
+        if host["iteration"] != start_iteration or not resuming:
+            run.checkpoint(host["iteration"], common.seed_checkpoints(state, host, args.num_envs))
     run.raise_if_stopped(host["iteration"])
     return run_dirs[0]
 

@@ -46,10 +46,14 @@ from common.checkpoint import (
     CHECKPOINTS,
     CheckpointError,
     checkpoint_to_resume,
+    count_iteration,
+    curve_state,
     latest_checkpoint,
     no_checkpoint_message,
     restore_checkpoint,
     save_checkpoint,
+    seed_checkpoints,
+    seed_state,
 )
 from common.cli import (
     CONFIG_JSON,
@@ -62,6 +66,7 @@ from common.cli import (
     flag,
     flag_text,
     ignored_flags,
+    learning_starts_note,
     os_error_text,
     parse_args,
     read_run_config,
@@ -71,7 +76,15 @@ from common.cli import (
     run_config,
     write_run_config,
 )
-from common.evaluate import episode_end, evaluate_bank, evaluate_policies, log_learning_curves, rollout, take_snapshot
+from common.evaluate import (
+    episode_end,
+    evaluate_bank,
+    evaluate_policies,
+    evaluate_seeds,
+    log_learning_curves,
+    rollout,
+    take_snapshot,
+)
 from common.io import (
     BEHAVIOUR_CSV,
     BEHAVIOUR_MAP_PNG,
@@ -119,12 +132,16 @@ from common.run import (
     cpu_expectation,
     cpu_iteration_s,
     duration_text,
+    env_step_progress,
     eval_due,
     flush_writer,
     keep_redrawing,
+    make_env,
     new_run_dirs,
     per_seed,
     session,
+    show_progress,
+    start_run,
     start_wandb,
     stop_notice,
     stop_on_signals,

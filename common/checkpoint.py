@@ -18,9 +18,12 @@ from __future__ import annotations
 import errno
 import os
 import shutil
-from typing import Any
+from typing import Any, Iterator
+
+import numpy as np
 
 from common._lazy import jax, jit_at_first_call, jnp
+from common.cli import write_run_config
 from common.io import file_digest_problem, write_file_digests
 from common.logs import THIRD_PARTY_LOG, closed_loop_reports_to, quiet_third_party
 
@@ -229,3 +232,48 @@ def no_checkpoint_message(run_dir: str, script: str) -> str:
         f"(--checkpoint-every / --checkpoint-every-s), so there is nothing to continue from; run the "
         f"{script} command again without --resume (it starts a new run directory; {run_dir} can be deleted)"
     )
+
+
+def seed_state(state: Any, i: int, num_seeds: int, num_envs: int) -> Any:
+    """Seed i of the state of `num_seeds` seeds side by side, shaped as a one-seed state (what its
+    checkpoint holds): its leaves lead with the seed axis [S], but those of the envs, all seeds' one
+    flat batch, with [S * num_envs] (rhpo_mjx, sacx_mjx)."""
+
+    def one(x):
+        n = num_envs if x.shape[0] == num_seeds * num_envs else 1  # where num_envs is 1, either reads alike
+        return x[i * n : (i + 1) * n]
+
+    return jax.tree.map(one, state)
+
+
+def curve_state(args: Any, state: Any, script: str, step: int | None, eval_salt: int) -> tuple[Any, dict]:
+    """(state, host counters) of a run whose evaluations write learning curves (rhpo_mjx, sacx_mjx):
+    iteration, env_steps, wall_time, each seed's episodes and learning-curve rows, and the evaluation
+    key (the seed's folded with `eval_salt`, split at each evaluation so that a resume goes on with
+    it). A resume (`args.resume`) restores checkpoint `step` into `state` (its template) and then
+    rewrites the run's config.json with the flags this resume changed, for the next one."""
+    n = args.num_seeds
+    key = np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), eval_salt)).tolist()
+    host = dict(iteration=0, env_steps=0, wall_time=0.0, episodes=[0] * n, rows=[[] for _ in range(n)], eval_key=key)
+    if args.resume is not None:
+        state, saved = restore_checkpoint(args.resume, state, script, step)
+        host.update(saved, episodes=[saved["episodes"]], rows=[saved["rows"]])
+        write_run_config(args.resume, args)
+    return state, host
+
+
+def count_iteration(host: dict, steps: int, seconds: float) -> tuple[int, int]:
+    """Counts in a learning-curve run's `host` (`curve_state`) an iteration of `steps` env steps per
+    seed that took `seconds`; returns the iteration and env steps it reached."""
+    host["iteration"] += 1
+    host["env_steps"] += steps
+    host["wall_time"] += seconds
+    return host["iteration"], host["env_steps"]
+
+
+def seed_checkpoints(state: Any, host: dict, num_envs: int) -> Iterator[tuple[Any, dict]]:
+    """The (state, meta) of each seed's checkpoint (`Run.checkpoint`), one seed at a time, of a
+    learning-curve run's `state` and `host` (`curve_state`): each seed's with its own episodes and rows."""
+    seeds = len(host["rows"])
+    for i in range(seeds):
+        yield seed_state(state, i, seeds, num_envs), dict(host, episodes=host["episodes"][i], rows=host["rows"][i])

@@ -297,3 +297,13 @@ def run_command(script: str, run: Callable[[], Any]) -> Any:
     except KeyboardInterrupt:
         print(f"{script}: interrupted (Ctrl-C); the checkpoints written so far are intact", file=sys.stderr, flush=True)
         os._exit(130)
+
+
+def learning_starts_note(args: Any) -> list[str]:
+    """The line for a --learning-starts that --replay-size caps (rhpo_mjx, sacx_mjx), or none."""
+    if args.learning_starts <= args.replay_size:
+        return []
+    return [
+        f"--learning-starts {args.learning_starts} exceeds --replay-size {args.replay_size}: the learner "
+        "starts once the replay is full"
+    ]

@@ -324,3 +324,27 @@ def evaluate_bank(
         f"phases at novelty > {novelty_threshold:g}), {BEHAVIOUR_MAP_PNG}"
     )
     return results
+
+
+def evaluate_seeds(
+    run: Any, host: dict, env, policy_fn: Callable, params: Any, task: str, tasks: Sequence[str]
+) -> float:
+    """One evaluation in a learning-curve run (rhpo_mjx, sacx_mjx) of every seed's policy (`params`
+    stacked, seed i at index i), --eval-rollouts episodes each from the next of host["eval_key"]:
+    the seeds' learning-curve rows and scalars (`log_learning_curves`). Returns the seeds' mean
+    `task` return."""
+    key, k_eval = jax.random.split(jnp.asarray(host["eval_key"], jnp.uint32))
+    host["eval_key"] = np.asarray(key).tolist()
+    res = evaluate_policies(env, policy_fn, params, k_eval, run.args.eval_rollouts)
+    log_learning_curves(
+        run.run_dirs,
+        run.writers,
+        host["rows"],
+        res,
+        task,
+        tasks,
+        host["env_steps"],
+        host["episodes"],
+        host["wall_time"],
+    )
+    return float(np.mean(res[f"{task}_mean"]))

@@ -26,13 +26,14 @@ import contextlib
 import dataclasses
 import functools
 import json
+import math
 import os
 import sys
 import time
 from typing import Any, Callable, Iterable, Optional, Sequence
 
-from common.checkpoint import save_checkpoint
-from common.cli import Stopped, write_run_config
+from common.checkpoint import checkpoint_to_resume, save_checkpoint
+from common.cli import Stopped, check_run_root, resumed_args, write_run_config
 from common.logs import THIRD_PARTY_LOG, quiet_third_party
 
 CHECKPOINT_EVERY_S = 600.0
@@ -395,3 +396,51 @@ def cpu_expectation(
         f"episodes are full length{warning}.\n"
         f"For a quick look on a CPU: python {command} {flags} (about {duration_text(quick_iteration_s)} per iteration)"
     )
+
+
+def start_run(args: Any, script: str, resumable: Sequence[str], validate: Callable, ignored: Callable):
+    """(args, checkpoint step) of a run or resume (rhpo_mjx, sacx_mjx) once every check it can fail
+    has passed, before anything is built (seconds, not a compile): a resume's config (`resumed_args`)
+    and checkpoint, else the run root, then `validate(args)`. A new run (step None) first names on
+    stderr the flags that it ignores (`ignored(args)`)."""
+    step = None
+    if args.resume is not None:
+        args = resumed_args(args, script, resumable)
+        step = checkpoint_to_resume(args.resume, script)[0]
+    else:
+        check_run_root(args.run_root)
+    validate(args)
+    if step is None:
+        for line in ignored(args):
+            print(f"{script}: {line}", file=sys.stderr)
+    return args, step
+
+
+def env_step_progress(run: Run, host: dict, learner_steps: str) -> tuple[int, int, Any]:
+    """(env steps per seed and iteration, iterations, progress bar of all seeds' env steps) of a run
+    (rhpo_mjx, sacx_mjx) of --num-envs x --traj-len steps an iteration up to --total-env-steps, after
+    the line on stderr that says so (`learner_steps`: how many an iteration runs)."""
+    args, seeds = run.args, len(run.run_dirs)
+    steps = args.num_envs * args.traj_len
+    total = math.ceil(args.total_env_steps / steps)
+    size = f"{seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, {learner_steps} per seed and iteration"
+    print(f"{size}, {total} iterations", file=sys.stderr)
+    done = min(host["iteration"], total) * steps * seeds
+    return steps, total, run.progress_bar(total * steps * seeds, done, unit="step", unit_scale=True)
+
+
+def show_progress(run: Run, bar: Any, host: dict, steps: int, seconds: float, updates: float, **postfix: str) -> None:
+    """The perf scalars (`Run.log_perf`) and the progress bar of the iteration just counted: `steps`
+    env steps per seed in `seconds` (also what a stop signal's notice says an iteration takes),
+    `updates` learner updates of all seeds."""
+    run.iteration_s, steps = seconds, steps * len(run.run_dirs)
+    run.log_perf(host["env_steps"], seconds, steps, updates=updates)
+    bar.update(steps)
+    bar.set_postfix(sps=f"{steps / seconds:.0f}", ups=f"{updates / seconds:.1f}", ep=host["episodes"][0], **postfix)
+
+
+def make_env(args: Any):
+    """The env of --env (`envs.make`), with --episode-length where it is set (None or 0: the env's own)."""
+    import envs
+
+    return envs.make(args.env, **({"episode_length": args.episode_length} if args.episode_length else {}))

@@ -353,7 +353,7 @@ def _tiny(tmp_path, bank, **kw):
 def _final_state(run_dir):
     """The latest checkpoint of one seed's run directory, without the leading seed axis (of size 1)."""
     args = common.read_run_config(run_dir, rh.Args, "rhpo_mjx.py")  # the config a resume of it runs
-    env = rh.make_env(args)
+    env = common.make_env(args)
     skills = rh.load_skills(args, OBS, ACT)
     learner = rh.get_learner(args, rh.make_spec(args, env, skills))[1]
     template = learner.init(jax.random.PRNGKey(0)[None], rh.stack_skills([skills]))
