@@ -936,15 +936,6 @@ class Skills(NamedTuple):
         return len(self.indices)
 
 
-def resolve_bank_path(path: str) -> str:
-    """A selmo run directory -> its bank/; a manifest.json -> its folder; else `path` itself."""
-    if os.path.isfile(path):
-        return os.path.dirname(os.path.abspath(path))
-    if os.path.isdir(os.path.join(path, "bank")):
-        return os.path.join(path, "bank")
-    return path
-
-
 def _snapshot_scales(cfg: dict) -> tuple[float, float]:
     """The snapshots' Gaussian-head constants (init_scale, min_scale) from their bank's config."""
     return float(cfg.get("policy_init_scale", 0.7)), float(cfg.get("policy_min_scale", 1e-6))
@@ -953,39 +944,6 @@ def _snapshot_scales(cfg: dict) -> tuple[float, float]:
 def phase_interval(args: Args) -> Optional[tuple[int, int]]:
     """The episode interval of --phase early, mid or late; None for auto and none."""
     return tuple(getattr(args, args.phase)) if args.phase in ("early", "mid", "late") else None
-
-
-def bank_behaviour(path: str, bank: common.Bank, args: Args) -> np.ndarray:
-    """[snapshots, 2F] behaviour descriptors of the bank at `path`: the behaviour.csv that selmo_mjx.py's
-    evaluation wrote beside it, if it holds these snapshots; else evaluated here (common's protocol,
-    the SelMo run's seed and rollouts, on this run's env), which says so in one line."""
-    csv_path = os.path.join(os.path.dirname(os.path.abspath(path)), common.BEHAVIOUR_CSV)
-    found = os.path.exists(csv_path)
-    if found:
-        table = common.read_behaviour_csv(csv_path)
-        if np.array_equal(table.episodes, bank.episodes):
-            return table.descriptors
-    cfg = bank.config or {}
-    rollouts = int(cfg.get("eval_rollouts", 20))
-    print(
-        f"{csv_path} {'holds other snapshots' if found else 'not found'}: evaluating {len(bank)} snapshots x "
-        f"{rollouts} rollouts for their behaviour (selmo_mjx.py --evaluate RUN writes it for reuse)",
-        file=sys.stderr,
-    )
-    bounds = (jnp.asarray(bank.obs_low), jnp.asarray(bank.obs_high))
-    scales = _snapshot_scales(cfg)
-
-    def policy(params, obs):  # the snapshot's clipped mean, as selmo_mjx.py evaluates it
-        return jnp.clip(snapshot_apply(params, obs, bounds, *scales)[0], -1.0, 1.0)
-
-    return common.evaluate_policies(
-        common.make_env(args),
-        policy,
-        bank.params,
-        jax.random.PRNGKey(int(cfg.get("seed", 1))),
-        rollouts,
-        snapshot_chunk=cfg.get("eval_snapshot_chunk") or None,
-    )["behaviour"]
 
 
 def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
@@ -998,21 +956,8 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
             f"--phase {args.phase} needs --bank (a selmo_mjx.py run directory or bank); "
             "use --phase none for the no-skill baseline"
         )
-    path = resolve_bank_path(args.bank)
-    bank = common.load_bank(path, expected_env=args.env)  # BankError (a ValueError) says why
-    if len(bank) == 0 or bank.params is None:
-        raise ValueError(f"snapshot bank {path} is empty")
-    p = bank.params["params"]
-    try:
-        out_dim = int(p["mean"]["kernel"].shape[-1])
-        in_dim = int(p["hidden_0"]["kernel"].shape[-2])
-    except (KeyError, TypeError, IndexError):
-        raise ValueError(f"snapshot bank {path} is damaged (its parameters are not a selmo_mjx Policy)") from None
-    if out_dim != act_size or in_dim != obs_size:
-        raise ValueError(
-            f"snapshot bank {path} holds policies for obs {in_dim} / actions {out_dim}, "
-            f"env {args.env!r} has obs {obs_size} / actions {act_size}"
-        )
+    path, bank = common.load_policy_bank(args.bank, args.env, obs_size, act_size)  # BankError says why
+    scales = _snapshot_scales(bank.config or {})
     if args.phase == "auto":
         later = int(np.sum(bank.episodes != 0))  # checked before an evaluation of the bank
         if later < args.num_skills:
@@ -1020,7 +965,13 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
                 f"snapshot bank has {later} snapshots besides the initial policy, "
                 f"--num-skills {args.num_skills} needs at least {args.num_skills}"
             )
-        idx = common.auto_skill_indices(bank.episodes, bank_behaviour(path, bank, args), args.num_skills)
+        bounds = (jnp.asarray(bank.obs_low), jnp.asarray(bank.obs_high))
+
+        def policy(params, obs):  # the snapshot's clipped mean, as selmo_mjx.py evaluates it
+            return jnp.clip(snapshot_apply(params, obs, bounds, *scales)[0], -1.0, 1.0)
+
+        behaviour = common.bank_behaviour(path, bank, common.make_env(args), policy)  # read, else evaluated
+        idx = common.auto_skill_indices(bank.episodes, behaviour, args.num_skills)
     else:
         seed = args.seed if args.skill_seed is None else args.skill_seed
         idx = common.interval_skill_indices(
@@ -1033,7 +984,7 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
         tuple(int(bank.episodes[i]) for i in idx),
         np.asarray(bank.obs_low, np.float32),
         np.asarray(bank.obs_high, np.float32),
-        *_snapshot_scales(bank.config or {}),
+        *scales,
         path,
     )
 

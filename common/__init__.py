@@ -28,6 +28,7 @@ from common.bank import (
     code_version,
     export_bank,
     load_bank,
+    load_policy_bank,
 )
 from common.behaviour import (
     MIN_PHASE_SNAPSHOTS,
@@ -77,6 +78,7 @@ from common.cli import (
     write_run_config,
 )
 from common.evaluate import (
+    bank_behaviour,
     episode_end,
     evaluate_bank,
     evaluate_policies,

@@ -3,6 +3,7 @@
     bank_create(path, env, obs_bounds, config)       an empty bank (manifest.json, no chunks)
     bank_append(path, stacked_params, episodes, wall_times) -> size
     load_bank(path, expected_env) -> Bank            params stacked on a leading snapshot axis
+    load_policy_bank(path, env, obs_size, act_size)  a run's bank, checked against an env's sizes
     export_bank(src, dst, stride=..., episode_range=..., indices=...)  a smaller bank
 
 A bank is a manifest (format, env, the observation bounds its policies normalise with, the run's
@@ -320,3 +321,27 @@ def export_bank(
     bank_create(dst, bank.env, bank.obs_bounds, bank.config, bank.code_version, extra)
     bank_append(dst, jax.tree.map(lambda x: x[sel], bank.params), bank.episodes[sel], bank.wall_times[sel])
     return load_bank(dst)
+
+
+def load_policy_bank(path: str, env: str, obs_size: int, act_size: int) -> tuple[str, Bank]:
+    """(folder, bank) of `path`: a selmo_mjx.py run directory (its bank/), a bank folder or its
+    manifest.json, whose policies must fit env `env` (observation and action sizes); a one-line
+    BankError for a missing, damaged, empty, wrong-env or wrong-shape bank."""
+    if os.path.isfile(path):
+        path = os.path.dirname(os.path.abspath(path))
+    elif os.path.isdir(os.path.join(path, "bank")):
+        path = os.path.join(path, "bank")
+    bank = load_bank(path, expected_env=env)
+    if len(bank) == 0 or bank.params is None:
+        raise BankError(f"snapshot bank {path} is empty")
+    p = bank.params["params"]
+    try:
+        out_dim, in_dim = int(p["mean"]["kernel"].shape[-1]), int(p["hidden_0"]["kernel"].shape[-2])
+    except (KeyError, TypeError, IndexError):
+        raise BankError(f"snapshot bank {path} is damaged (its parameters are not a selmo_mjx Policy)") from None
+    if out_dim != act_size or in_dim != obs_size:
+        raise BankError(
+            f"snapshot bank {path} holds policies for obs {in_dim} / actions {out_dim}, "
+            f"env {env!r} has obs {obs_size} / actions {act_size}"
+        )
+    return path, bank

@@ -17,6 +17,7 @@ replays one episode of one snapshot (for videos).
 from __future__ import annotations
 
 import os
+import sys
 import time
 from typing import Any, Callable, Sequence, Mapping
 
@@ -31,6 +32,7 @@ from common.io import (
     LEARNING_CURVE_CSV,
     TIMELINE_CSV,
     TIMELINE_PNG,
+    read_behaviour_csv,
     write_behaviour_csv,
     write_learning_curve_csv,
     write_timeline_csv,
@@ -348,3 +350,24 @@ def evaluate_seeds(
         host["wall_time"],
     )
     return float(np.mean(res[f"{task}_mean"]))
+
+
+def bank_behaviour(path: str, bank: Bank, env, policy_fn: Callable) -> np.ndarray:
+    """(S, 2F) behaviour descriptors of the bank in folder `path`: those of the BEHAVIOUR_CSV that
+    selmo_mjx.py's evaluation wrote beside it, if it holds these snapshots; else evaluated here on
+    `env` (`evaluate_policies`, with the SelMo run's seed, rollouts and chunk), which says so in one line."""
+    csv_path = os.path.join(os.path.dirname(os.path.abspath(path)), BEHAVIOUR_CSV)
+    found = os.path.exists(csv_path)
+    if found:
+        table = read_behaviour_csv(csv_path)
+        if np.array_equal(table.episodes, bank.episodes):
+            return table.descriptors
+    cfg = bank.config or {}
+    rollouts = int(cfg.get("eval_rollouts", 20))
+    print(
+        f"{csv_path} {'holds other snapshots' if found else 'not found'}: evaluating {len(bank)} snapshots x "
+        f"{rollouts} rollouts for their behaviour (selmo_mjx.py --evaluate RUN writes it for reuse)",
+        file=sys.stderr,
+    )
+    key, chunk = jax.random.PRNGKey(int(cfg.get("seed", 1))), cfg.get("eval_snapshot_chunk") or None
+    return evaluate_policies(env, policy_fn, bank.params, key, rollouts, snapshot_chunk=chunk)["behaviour"]

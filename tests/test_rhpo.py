@@ -264,7 +264,7 @@ def test_auto_phase_picks_one_skill_per_planted_behaviour(tmp_path, capsys, monk
         calls.append((len(jax.tree.leaves(params)[0]), num_rollouts, env.task_names))
         return {"behaviour": descriptors}
 
-    monkeypatch.setattr(common, "evaluate_policies", evaluate)
+    monkeypatch.setattr(common.evaluate, "evaluate_policies", evaluate)  # what common.bank_behaviour calls
     _write_behaviour(run, np.arange(13) * 50, descriptors)  # another bank's episodes
     assert rh.load_skills(args, OBS, ACT).indices == skills.indices
     os.remove(run / common.BEHAVIOUR_CSV)
