@@ -153,16 +153,7 @@ RESUMABLE = ("total_env_steps", *common.RUN_FLAGS)
 # Fields that change nothing a jitted function computes (run bookkeeping, skill choice).
 NOT_COMPUTATION = (
     *common.NOT_COMPUTATION,
-    "total_env_steps",
-    "bank",
-    "phase",
-    "early",
-    "mid",
-    "late",
-    "skill_seed",
-    "allow_partial_interval",
-    "eval_every",
-    "eval_rollouts",
+    *"total_env_steps bank phase early mid late skill_seed allow_partial_interval eval_every eval_rollouts".split(),
 )
 # The skill flags each --phase does not read.
 PHASE_IGNORES = {
@@ -996,28 +987,11 @@ def validate_args(args: Args) -> None:
     """One-line ValueError for settings that cannot run."""
     common.check_flags(
         args,
-        positive=[
-            "num_seeds",
-            "num_envs",
-            "total_env_steps",
-            "traj_len",
-            "replay_size",
-            "batch_size",
-            "max_samples_per_traj",
-            "num_action_samples",
-            "target_update_period",
-            "eval_every",
-            "eval_rollouts",
-            "samples_per_insert",
-            "policy_lr",
-            "critic_lr",
-            "dual_lr",
-            "epsilon",
-            "epsilon_mean",
-            "epsilon_stddev",
-            "epsilon_categorical",
-            "policy_init_scale",
-        ],
+        positive=(
+            "num_seeds num_envs total_env_steps traj_len replay_size batch_size max_samples_per_traj num_action_samples "
+            "target_update_period eval_every eval_rollouts samples_per_insert policy_lr critic_lr dual_lr epsilon "
+            "epsilon_mean epsilon_stddev epsilon_categorical policy_init_scale"
+        ).split(),
         non_negative=["checkpoint_every", "checkpoint_every_s"],
         unit_interval=["discount", "retrace_lambda"],
     )

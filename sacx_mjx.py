@@ -765,37 +765,12 @@ def validate_args(args: Args) -> None:
     """One-line ValueError for settings that cannot run (before anything is built or written)."""
     common.check_flags(
         args,
-        positive=[
-            "num_seeds",
-            "num_envs",
-            "total_env_steps",
-            "traj_len",
-            "replay_size",
-            "batch_size",
-            "schedule_period",
-            "samples_per_insert",
-            "target_update_period",
-            "num_action_samples",
-            "epsilon",
-            "epsilon_mean",
-            "epsilon_stddev",
-            "policy_lr",
-            "critic_lr",
-            "dual_lr",
-            "sacq_lr",
-            "sacq_temperature",
-            "policy_init_scale",
-            "eval_every",
-            "eval_rollouts",
-        ],
-        non_negative=[
-            "episode_length",
-            "learner_steps",
-            "learning_starts",
-            "checkpoint_every",
-            "checkpoint_every_s",
-            "policy_min_scale",
-        ],
+        positive=(
+            "num_seeds num_envs total_env_steps traj_len replay_size batch_size schedule_period samples_per_insert "
+            "target_update_period num_action_samples epsilon epsilon_mean epsilon_stddev policy_lr critic_lr dual_lr "
+            "sacq_lr sacq_temperature policy_init_scale eval_every eval_rollouts"
+        ).split(),
+        non_negative="episode_length learner_steps learning_starts checkpoint_every checkpoint_every_s policy_min_scale".split(),
         unit_interval=["discount", "retrace_lambda", "sacq_epsilon"],
     )
     common.check_seeds_and_replay(args)
