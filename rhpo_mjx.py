@@ -46,7 +46,6 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
     """Iterations between full-state checkpoints (0: only at the end)."""
     num_seeds: int = 1
     """Train seeds seed .. seed+num_seeds-1 side by side in one process, one run directory each (README, "seeds")."""
-
     # -- skills --
     bank: Optional[str] = None
     """SelMo snapshot bank: a selmo_mjx.py run directory, its bank/ folder or manifest.json (not with --phase none)."""
@@ -64,7 +63,6 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
     """Seed of the snapshot draw; None = --seed (each seed of a study gets its own 5 skills; auto draws nothing)."""
     allow_partial_interval: bool = False
     """Accept a bank whose last snapshot lies before the interval's end (draw from what exists)."""
-
     # -- environment --
     env: str = "jaco"
     """Environment name for envs.make; must match the bank's env."""
@@ -76,7 +74,6 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
     """Parallel actors (the same as sacx_mjx.py's default, so curves share an x axis)."""
     total_env_steps: int = 20_000_000
     """Env steps (all actors together) to collect; 2e7 = 5e4 JACO episodes (as sacx_mjx.py)."""
-
     # -- replay --
     traj_len: int = 50
     """T: transitions per stored trajectory (paper: 50)."""
@@ -90,7 +87,6 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
     """Each inserted trajectory is drawn about this many times (`learner_steps`)."""
     learning_starts: int = 1000
     """Trajectories in the replay before the learner runs (never learn on a starved replay)."""
-
     # -- networks --
     policy_hidden: tuple[int, ...] = (256, 256, 128)
     """Trainable component's torso, SelMo's policy architecture [256, elu, 256, elu, 128, elu]."""
@@ -102,7 +98,6 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
     """Initial stddev of the trainable component (acme: 0.7)."""
     policy_min_scale: float = 1e-6
     """Floor of its stddev (acme: 1e-6)."""
-
     # -- MPO / RHPO (acme defaults unless noted) --
     policy_lr: float = 3e-4
     """Adam step size of high level + trainable component (paper: 3e-4)."""
@@ -140,7 +135,6 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
     """KL bound of the action-penalty objective (acme: 0.001)."""
     target_update_period: int = 100
     """Learner steps between hard target-network copies (acme: 100)."""
-
     # -- evaluation --
     eval_every: int = 200_000
     """Env steps between evaluations, at each multiple (SAC-X's spacing; about 4 iterations at 1024 envs x 50 steps); also after the first and the last iteration."""
@@ -293,31 +287,20 @@ class Nets(NamedTuple):
     skills: Any  # (frozen params, raw obs [..., obs]) -> (means, stds) [..., K, D], or None
 
 
-def make_skills(spec: Spec):
-    """The frozen skills' (means, stds) function of Nets.skills, or None without skills."""
-    if not spec.num_skills:
-        return None
-    s_bounds = (jnp.asarray(spec.skill_obs_low, jnp.float32), jnp.asarray(spec.skill_obs_high, jnp.float32))
+def make_nets(args: Args, spec: Spec) -> Nets:
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    low, high = f32(spec.obs_low), f32(spec.obs_high)
+    skill_bounds = (f32(spec.skill_obs_low), f32(spec.skill_obs_high))
 
     def skills(frozen, obs):
-        one = lambda p: snapshot_apply(p, obs, s_bounds, spec.skill_init_scale, spec.skill_min_scale)  # noqa: E731
+        one = lambda p: snapshot_apply(p, obs, skill_bounds, spec.skill_init_scale, spec.skill_min_scale)  # noqa: E731
         means, stds = jax.vmap(one)(jax.lax.stop_gradient(frozen))  # [K, ..., D]
         return jax.lax.stop_gradient((jnp.moveaxis(means, 0, -2), jnp.moveaxis(stds, 0, -2)))
 
-    return skills
-
-
-def make_nets(args: Args, spec: Spec) -> Nets:
-    low, high = jnp.asarray(spec.obs_low, jnp.float32), jnp.asarray(spec.obs_high, jnp.float32)
-    norm = lambda o: normalize_obs(o, low, high)  # noqa: E731
+    high_level = HighLevel(spec.num_skills + 1, tuple(args.high_level_hidden))
     comp = Policy(spec.act_size, tuple(args.policy_hidden), args.policy_init_scale, args.policy_min_scale)
-    return Nets(
-        HighLevel(spec.num_skills + 1, tuple(args.high_level_hidden)),
-        comp,
-        Critic(tuple(args.critic_hidden)),
-        norm,
-        make_skills(spec),
-    )
+    norm = lambda o: normalize_obs(o, low, high)  # noqa: E731
+    return Nets(high_level, comp, Critic(tuple(args.critic_hidden)), norm, skills if spec.num_skills else None)
 
 
 def mixture(nets: Nets, params, frozen, obs):
@@ -443,18 +426,7 @@ def init_duals(args: Args, act_size: int) -> Duals:
 
 
 def rhpo_policy_loss(
-    duals: Duals,
-    online_logits,
-    target_logits,
-    o_mean,
-    o_std,
-    t_mean,
-    t_std,
-    skill_means,
-    skill_stds,
-    actions,
-    q_values,
-    args: Args,
+    duals, online_logits, target_logits, o_mean, o_std, t_mean, t_std, skill_means, skill_stds, actions, q_values, args
 ):
     """RHPO M-step + duals on X states.
 
@@ -501,26 +473,13 @@ def rhpo_policy_loss(
     kl_cat = jnp.sum(jnp.exp(log_w_t) * (log_w_t - log_w_o), axis=-1, keepdims=True)  # [X, 1]
     kl_mean = gaussian_kl(t_mean, t_std, o_mean, t_std)  # [X, D]
     kl_std = gaussian_kl(t_mean, t_std, t_mean, o_std)
-    alpha_cat, alpha_mean, alpha_std = (
-        dual_value(duals.log_alpha_categorical),
-        dual_value(duals.log_alpha_mean),
-        dual_value(duals.log_alpha_stddev),
-    )
+    alpha_cat = dual_value(duals.log_alpha_categorical)
+    alpha_mean, alpha_std = dual_value(duals.log_alpha_mean), dual_value(duals.log_alpha_stddev)
     l_kl_cat, l_alpha_cat = kl_penalty_and_dual_loss(kl_cat, alpha_cat, args.epsilon_categorical)
     l_kl_mean, l_alpha_mean = kl_penalty_and_dual_loss(kl_mean, alpha_mean, args.epsilon_mean)
     l_kl_std, l_alpha_std = kl_penalty_and_dual_loss(kl_std, alpha_std, args.epsilon_stddev)
-    loss = (
-        loss_cat
-        + loss_mean
-        + loss_std
-        + l_kl_cat
-        + l_kl_mean
-        + l_kl_std
-        + l_alpha_cat
-        + l_alpha_mean
-        + l_alpha_std
-        + loss_temperature
-    )
+    loss_policy = loss_cat + loss_mean + loss_std
+    loss = loss_policy + l_kl_cat + l_kl_mean + l_kl_std + l_alpha_cat + l_alpha_mean + l_alpha_std + loss_temperature
     w = jnp.exp(log_w_o)
     stats = {
         "mpo/temperature": jnp.mean(temperature),
@@ -534,7 +493,7 @@ def rhpo_policy_loss(
         "mpo/task_component_stddev": jnp.mean(o_std),
         "mpo/q_min": jnp.mean(jnp.min(q_values, axis=0)),
         "mpo/q_max": jnp.mean(jnp.max(q_values, axis=0)),
-        "losses/policy_loss": loss_cat + loss_mean + loss_std,
+        "losses/policy_loss": loss_policy,
         "mixture/entropy": -jnp.mean(jnp.sum(w * log_w_o, -1)),
     }
     for c in range(w.shape[-1]):
@@ -553,13 +512,9 @@ class Replay(NamedTuple):
 
 
 def replay_init(capacity: int, example: dict) -> Replay:
+    data = {k: jnp.zeros((capacity,) + v.shape, v.dtype) for k, v in example.items()}
     z = jnp.zeros((), jnp.int32)
-    return Replay(
-        {k: jnp.zeros((capacity,) + v.shape, v.dtype) for k, v in example.items()},
-        jnp.zeros((capacity,), jnp.int32),
-        z,
-        z,
-    )
+    return Replay(data, jnp.zeros((capacity,), jnp.int32), z, z)
 
 
 def replay_insert(replay: Replay, items: dict) -> Replay:
@@ -633,10 +588,11 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
     skipped (state unchanged) while the replay holds too few eligible trajectories."""
     B, T, M = args.batch_size, args.traj_len, args.num_action_samples  # M action samples per state
     policy_tx, critic_tx, dual_tx = make_optimizers(args)
-
     one_truncation = spec.episode_length >= T  # two time limits are >= episode_length steps apart
+    samples = lambda x: jnp.broadcast_to(x, (M,) + x.shape)  # noqa: E731  (one row per action sample)
+    retrace = jax.vmap(retrace_targets, in_axes=(0, 0, 0, 0, 0, 0, None))  # over the B trajectories
 
-    def losses(params, critic_params, duals, target_params, target_critic_params, frozen, batch, key):
+    def losses(params, critic_params, duals, ts: TrainState, batch, key):  # ts: the targets and the skills
         BT = B * T
         action = batch["action"].reshape(BT, -1)
         # Target mixture and critic at the E-step's states s_t plus the few next states that
@@ -645,16 +601,11 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         states, next_rows = value_rows(batch["obs"], batch["next_obs"], truncation, one_truncation)
         R = states.shape[1]
         rows = states.reshape(B * R, -1)
-        t_logits, t_means, t_stds = mixture(nets, target_params, frozen, rows)  # [B R, C(, D)]
-        sampled = mixture_sample(
-            key,
-            jnp.broadcast_to(t_logits, (M,) + t_logits.shape),
-            jnp.broadcast_to(t_means, (M,) + t_means.shape),
-            jnp.broadcast_to(t_stds, (M,) + t_stds.shape),
-        )[0]  # [M, B R, D]
+        t_logits, t_means, t_stds = mixture(nets, ts.target_params, ts.frozen, rows)  # [B R, C(, D)]
+        sampled = mixture_sample(key, samples(t_logits), samples(t_means), samples(t_stds))[0]  # [M, B R, D]
         rows_n = nets.norm(rows)
-        q_sampled = nets.critic.apply(target_critic_params, jnp.broadcast_to(rows_n, (M,) + rows_n.shape), sampled)
-        v_next = jnp.take_along_axis(jnp.mean(q_sampled, axis=0).reshape(B, R), next_rows, axis=1)
+        q_sampled = nets.critic.apply(ts.target_critic_params, samples(rows_n), sampled)
+        v_next = jnp.take_along_axis(jnp.mean(q_sampled, axis=0).reshape(B, R), next_rows, axis=1)  # [B, T]
 
         def at_s(x, axis=0):  # the rows of s_0..s_{T-1}: [.., B R, ..] -> [.., B T, ..] along `axis`
             x = x.reshape(x.shape[:axis] + (B, R) + x.shape[axis + 1 :])
@@ -668,16 +619,8 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         obs_n = at_s(rows_n)
         log_pi = mixture_log_prob(action, t_logits, t_means, t_stds)
         c = trace_coefficients(log_pi - batch["logp"].reshape(-1), args.retrace_lambda)
-        q_taken = nets.critic.apply(target_critic_params, obs_n, action)
-        g = jax.vmap(retrace_targets, in_axes=(0, 0, 0, 0, 0, 0, None))(
-            batch["reward"],
-            batch["terminal"],
-            batch["done"],
-            q_taken.reshape(B, T),
-            v_next.reshape(B, T),
-            c.reshape(B, T),
-            args.discount,
-        )
+        q_taken = nets.critic.apply(ts.target_critic_params, obs_n, action).reshape(B, T)
+        g = retrace(batch["reward"], batch["terminal"], batch["done"], q_taken, v_next, c.reshape(B, T), args.discount)
         g = jax.lax.stop_gradient(g.reshape(-1))
         q = nets.critic.apply(critic_params, obs_n, action)
         critic_loss = 0.5 * jnp.mean(jnp.square(q - g))
@@ -685,30 +628,12 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         # -- policy: RHPO on the trainable parts --
         o_logits = nets.high.apply(params["high"], obs_n)
         o_mean, o_std = nets.comp.apply(params["comp"], obs_n)
-        skill_means = t_means[:, 1:] if spec.num_skills else None
-        skill_stds = t_stds[:, 1:] if spec.num_skills else None
+        skills = (t_means[:, 1:], t_stds[:, 1:]) if spec.num_skills else (None, None)  # the frozen components
         loss, stats = rhpo_policy_loss(
-            duals,
-            o_logits,
-            t_logits,
-            o_mean,
-            o_std,
-            t_means[:, 0],
-            t_stds[:, 0],
-            skill_means,
-            skill_stds,
-            sampled,
-            q_improve,
-            args,
+            duals, o_logits, t_logits, o_mean, o_std, t_means[:, 0], t_stds[:, 0], *skills, sampled, q_improve, args
         )
-        stats.update(
-            {
-                "losses/critic_loss": critic_loss,
-                "critic/q_mean": jnp.mean(q),
-                "critic/target_mean": jnp.mean(g),
-                "critic/retrace_c_mean": jnp.mean(c),
-            }
-        )
+        stats.update({"losses/critic_loss": critic_loss, "critic/q_mean": jnp.mean(q)})
+        stats.update({"critic/target_mean": jnp.mean(g), "critic/retrace_c_mean": jnp.mean(c)})
         return loss + critic_loss, stats
 
     grad_fn = jax.grad(losses, argnums=(0, 1, 2), has_aux=True)
@@ -721,16 +646,7 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         def update(ts):
             batch = {k: v[idx] for k, v in ts.replay.data.items()}
             replay = ts.replay._replace(count=ts.replay.count.at[idx].add(1))
-            (g_pi, g_q, g_dual), stats = grad_fn(
-                ts.params,
-                ts.critic_params,
-                ts.duals,
-                ts.target_params,
-                ts.target_critic_params,
-                ts.frozen,
-                batch,
-                k_loss,
-            )
+            (g_pi, g_q, g_dual), stats = grad_fn(ts.params, ts.critic_params, ts.duals, ts, batch, k_loss)
             up, policy_opt = policy_tx.update(g_pi, ts.policy_opt, ts.params)
             params = optax.apply_updates(ts.params, up)
             up, critic_opt = critic_tx.update(g_q, ts.critic_opt, ts.critic_params)
@@ -738,6 +654,7 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
             up, dual_opt = dual_tx.update(g_dual, ts.dual_opt, ts.duals)
             duals = clip_duals(optax.apply_updates(ts.duals, up))
             steps = ts.learner_steps + 1
+            copy = lambda new, old: optax.periodic_update(new, old, steps, args.target_update_period)  # noqa: E731
             return ts._replace(
                 params=params,
                 critic_params=critic_params,
@@ -747,10 +664,8 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
                 dual_opt=dual_opt,
                 replay=replay,
                 learner_steps=steps,
-                target_params=optax.periodic_update(params, ts.target_params, steps, args.target_update_period),
-                target_critic_params=optax.periodic_update(
-                    critic_params, ts.target_critic_params, steps, args.target_update_period
-                ),
+                target_params=copy(params, ts.target_params),
+                target_critic_params=copy(critic_params, ts.target_critic_params),
             ), stats
 
         def skip(ts):
@@ -760,11 +675,6 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         return ts, (ok, stats)
 
     return step
-
-
-def _masked_mean(stats: dict, ok):
-    n = jnp.maximum(jnp.sum(ok), 1)
-    return {k: jnp.sum(jnp.where(ok, v, 0.0)) / n for k, v in stats.items()}
 
 
 class Learner(NamedTuple):
@@ -801,16 +711,8 @@ def make_learner(args: Args, env, spec: Spec) -> Learner:
         env_state = train_env.reset(jax.random.split(k_env, N))
         params, critic_params, duals = init_learner_params(args, spec, nets, k_net)
         f32 = lambda *s: jnp.zeros((T,) + s, jnp.float32)  # noqa: E731
-        traj = dict(
-            obs=f32(spec.obs_size),
-            action=f32(spec.act_size),
-            logp=f32(),
-            next_obs=f32(spec.obs_size),
-            reward=f32(),
-            terminal=f32(),
-            done=f32(),
-            component=jnp.zeros((T,), jnp.int32),
-        )
+        traj = dict(obs=f32(spec.obs_size), next_obs=f32(spec.obs_size), action=f32(spec.act_size))  # as `collect`'s
+        traj.update({k: f32() for k in ("logp", "reward", "terminal", "done")}, component=jnp.zeros((T,), jnp.int32))
         return TrainState(
             env_state,
             jnp.zeros((N,)),
@@ -877,7 +779,8 @@ def make_learner(args: Args, env, spec: Spec) -> Learner:
         key, k_learn = jax.random.split(ts.key)
         ts = ts._replace(key=key, replay=replay_insert(ts.replay, traj))
         ts, (ok, stats) = jax.lax.scan(learner_step, ts, jax.random.split(k_learn, K))
-        metrics = _masked_mean(stats, ok)
+        n = jnp.maximum(jnp.sum(ok), 1)
+        metrics = {k: jnp.sum(jnp.where(ok, v, 0.0)) / n for k, v in stats.items()}  # over the steps that ran
         metrics.update(
             {
                 "perf/learner_updates": jnp.sum(ok),
@@ -1006,9 +909,7 @@ def validate_args(args: Args) -> None:
 
 def make_spec(args: Args, env, skills: Skills) -> Spec:
     low, high = env.observation_bounds
-    shapes = ()
-    if skills.num:
-        shapes = tuple(tuple(np.shape(x)[1:]) for x in jax.tree.leaves(skills.params))
+    shapes = tuple(tuple(np.shape(x)[1:]) for x in jax.tree.leaves(skills.params))  # () without skills
     return Spec(
         int(env.observation_size),
         int(env.action_size),

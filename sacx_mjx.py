@@ -229,25 +229,15 @@ class Spec:
 
 
 def make_networks(args: Args, spec: Spec):
-    policy = Policy(
-        spec.action_dim,
-        spec.num_intentions,
-        args.policy_torso,
-        args.policy_head,
-        args.policy_init_scale,
-        args.policy_min_scale,
-    )
-    critic = Critic(spec.num_intentions, args.critic_torso, args.critic_head)
-    return policy, critic
+    scales = (args.policy_init_scale, args.policy_min_scale)
+    policy = Policy(spec.action_dim, spec.num_intentions, args.policy_torso, args.policy_head, *scales)
+    return policy, Critic(spec.num_intentions, args.critic_torso, args.critic_head)
 
 
 def normaliser(obs_bounds):
+    """obs -> obs mapped from its bounds into [-1, 1], clipped (selmo_mjx's normaliser)."""
     low, high = (jnp.asarray(b, jnp.float32) for b in obs_bounds)
-
-    def normalise(obs):
-        return jnp.clip(2.0 * (obs - low) / (high - low) - 1.0, -1.0, 1.0)
-
-    return normalise
+    return lambda obs: jnp.clip(2.0 * (obs - low) / (high - low) - 1.0, -1.0, 1.0)
 
 
 # ===============================================================================================
@@ -597,6 +587,7 @@ def make_learner_update(args: Args, spec: Spec, normalise):
         upd, opt_duals = dual_opt.update(grads["duals"], mpo["opt_duals"])
         duals = clip_duals(optax.apply_updates(mpo["duals"], upd))  # acme's floor of -18
         steps = mpo["steps"] + 1
+        copy = lambda new, old: optax.periodic_update(new, old, steps, args.target_update_period)  # noqa: E731
         new = {
             "policy": policy_params,
             "critic": critic_params,
@@ -605,12 +596,8 @@ def make_learner_update(args: Args, spec: Spec, normalise):
             "opt_critic": opt_critic,
             "opt_duals": opt_duals,
             "steps": steps,
-            "target_policy": optax.periodic_update(
-                policy_params, mpo["target_policy"], steps, args.target_update_period
-            ),
-            "target_critic": optax.periodic_update(
-                critic_params, mpo["target_critic"], steps, args.target_update_period
-            ),
+            "target_policy": copy(policy_params, mpo["target_policy"]),
+            "target_critic": copy(critic_params, mpo["target_critic"]),
         }
         return new, metrics
 
@@ -618,11 +605,9 @@ def make_learner_update(args: Args, spec: Spec, normalise):
 
 
 def learner_steps_per_iteration(args: Args) -> int:
-    """K = round(samples_per_insert * num_envs / batch_size) (num_envs new trajectories per iteration),
-    unless --learner-steps sets it."""
-    if args.learner_steps > 0:
-        return args.learner_steps
-    return max(1, round(args.samples_per_insert * args.num_envs / args.batch_size))
+    """K: --learner-steps, else round(samples_per_insert * num_envs / batch_size) (num_envs new
+    trajectories per iteration)."""
+    return args.learner_steps or max(1, round(args.samples_per_insert * args.num_envs / args.batch_size))
 
 
 class Learner(NamedTuple):
@@ -731,18 +716,11 @@ def make_learner(args: Args, env) -> Learner:
         for i, name in enumerate(spec.intentions):
             metrics[f"train_return/{name}"] = returns[:, i] / jnp.maximum(episodes, 1.0)
             metrics[f"schedule_fraction/{name}"] = jnp.mean(segments["intention"] == i, axis=(1, 2))
-        for h in range(carry[1]["q_table"].shape[1]):
+        env_state, sched, ep_return = carry
+        for h in range(sched["q_table"].shape[1]):
             for i, name in enumerate(spec.intentions):
-                metrics[f"sacq_table/slot{h}_{name}"] = carry[1]["q_table"][:, h, i]
-        new_state = {
-            "mpo": mpo,
-            "replay": replay,
-            "env": carry[0],
-            "sched": carry[1],
-            "ep_return": carry[2],
-            "key": key,
-        }
-        return new_state, metrics
+                metrics[f"sacq_table/slot{h}_{name}"] = sched["q_table"][:, h, i]
+        return dict(mpo=mpo, replay=replay, env=env_state, sched=sched, ep_return=ep_return, key=key), metrics
 
     def eval_policy(policy_params, obs):
         """The deterministic main-task policy (intention 0's mean) for one observation."""
@@ -844,9 +822,8 @@ def train(args: Args, progress: bool = True) -> str:
             for i, w in enumerate(run.writers):
                 host["episodes"][i] += int(metrics["episodes"][i])
                 for name, value in metrics.items():
-                    if (not do_learn and name.startswith(learner_names)) or (
-                        name.startswith("train_return") and not metrics["episodes"][i]
-                    ):
+                    unlearned = not do_learn and name.startswith(learner_names)
+                    if unlearned or (name.startswith("train_return") and not metrics["episodes"][i]):
                         continue  # nothing learned / no episode finished in this iteration
                     w.add_scalar(f"train/{name}" if "/" not in name else name, float(value[i]), x)
             if common.eval_due(x, steps, args.eval_every, it, total):
