@@ -8,16 +8,13 @@ Behaviour", Fig 5; Wulfmeier et al. 2019, "Regularized Hierarchical Policy Optim
 The policy is a mixture pi(a|s) = sum_c w_c(s) N(a; mu_c(s), sigma_c(s)) under a high-level
 categorical w(s). Component 0 is trained (SelMo's policy architecture); components 1..K are K =
 --num-skills frozen bank snapshots (`load_skills`: drawn from a phase's interval, or with --phase
-auto the K that cover the behaviour map), held in `TrainState.frozen`, outside every gradient.
---phase none leaves component 0 alone: plain MPO with one Gaussian.
+auto the K that cover the behaviour map), outside every gradient. --phase none: plain MPO.
 
 One jitted `iteration` (state donated, vmapped over --num-seeds) collects T steps in all envs with
-the mixture (its log-prob stored as the behaviour mu), inserts them into one FIFO replay, and runs K
-learner steps in a lax.scan (`make_learner_step`): Retrace targets from the target networks, the
-E-step on 20 target-mixture actions per state, and acme's decoupled M-step over the mixture with a
-KL bound on the categorical (`rhpo_policy_loss`). The MPO, Retrace and Gaussian pieces copy
-selmo_mjx.py's (tests/test_mpo_copies.py keeps them equal). Evaluations write the learning-curve
-CSV that Fig 5 plots (`common.evaluate_policies`).
+the mixture into one FIFO replay and runs K learner steps (`make_learner_step`): Retrace targets,
+the E-step on target-mixture actions, and acme's decoupled M-step over the mixture with a KL bound
+on the categorical (`rhpo_policy_loss`). The MPO, Retrace and Gaussian pieces copy selmo_mjx.py's
+(tests/test_mpo_copies.py). Evaluations write the learning-curve CSV that Fig 5 plots.
 """
 
 from __future__ import annotations

@@ -7,15 +7,14 @@ Intentions are the main task (index 0) followed by the auxiliaries; each has a p
 head on shared torsos of SelMo's sizes. Every actor follows the intention its scheduler picked,
 anew every `schedule_period` steps of its episode: SAC-U uniformly, SAC-Q by a Boltzmann draw over
 a table of the main-task return after each slot (`schedule_choose`, simpler than the paper's
-history-indexed table). All actors write T-step segments with every intention's reward and the
-behaviour log-prob into one FIFO replay (`init_replay`).
+history-indexed table), into one FIFO replay of T-step segments with every intention's reward.
 
-One jitted `iteration` (state donated, vmapped over --num-seeds) collects T steps, inserts them,
-and, once the replay holds `learning_starts` segments, runs K = 32 * num_envs / batch_size learner
-steps in a lax.scan. Every intention learns off-policy on its own reward: Retrace for the critic,
-MPO with decoupled mean and stddev KL duals for the policy, vmapped over intentions. MPO rather than
-SAC's entropy step, so that Fig 5 compares hand-designed auxiliaries with SelMo skills, not two
-optimisers; the MPO, Retrace and Gaussian pieces copy selmo_mjx.py's (tests/test_mpo_copies.py).
+One jitted `iteration` (state donated, vmapped over --num-seeds) collects T steps and, once the
+replay holds `learning_starts` segments, runs K learner steps in a lax.scan: every intention learns
+off-policy on its own reward, Retrace for the critic and MPO with decoupled mean and stddev KL duals
+for the policy. MPO rather than SAC's entropy step, so that Fig 5 compares hand-designed auxiliaries
+with SelMo skills, not two optimisers; the MPO, Retrace and Gaussian pieces copy selmo_mjx.py's
+(tests/test_mpo_copies.py).
 """
 
 from __future__ import annotations
