@@ -8,16 +8,13 @@ Behaviour", Fig 5; Wulfmeier et al. 2019, "Regularized Hierarchical Policy Optim
 The policy is a mixture pi(a|s) = sum_c w_c(s) N(a; mu_c(s), sigma_c(s)) under a high-level
 categorical w(s). Component 0 is trained (SelMo's policy architecture); components 1..K are K =
 --num-skills frozen bank snapshots (`load_skills`: drawn from a phase's interval, or with --phase
-auto the K that cover the behaviour map), held in `TrainState.frozen`, outside every gradient.
---phase none leaves component 0 alone: plain MPO with one Gaussian.
+auto the K that cover the behaviour map), outside every gradient. --phase none: plain MPO.
 
 One jitted `iteration` (state donated, vmapped over --num-seeds) collects T steps in all envs with
-the mixture (its log-prob stored as the behaviour mu), inserts them into one FIFO replay, and runs K
-learner steps in a lax.scan (`make_learner_step`): Retrace targets from the target networks, the
-E-step on 20 target-mixture actions per state, and acme's decoupled M-step over the mixture with a
-KL bound on the categorical (`rhpo_policy_loss`). The MPO, Retrace and Gaussian pieces copy
-selmo_mjx.py's (tests/test_mpo_copies.py keeps them equal). Evaluations write the learning-curve
-CSV that Fig 5 plots (`common.evaluate_policies`).
+the mixture into one FIFO replay and runs K learner steps (`make_learner_step`): Retrace targets,
+the E-step on target-mixture actions, and acme's decoupled M-step over the mixture with a KL bound
+on the categorical (`rhpo_policy_loss`). The MPO, Retrace and Gaussian pieces copy selmo_mjx.py's
+(tests/test_mpo_copies.py). Evaluations write the learning-curve CSV that Fig 5 plots.
 """
 
 from __future__ import annotations
@@ -25,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import sys
 import time
@@ -34,9 +30,7 @@ from typing import Any, Literal, NamedTuple, Optional, Sequence
 import common
 
 
-# =============================================================================================
-# Config
-# =============================================================================================
+# ==== Config ====
 @dataclasses.dataclass
 class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the three scripts share, then RHPO's
     exp_name: Optional[str] = None
@@ -47,7 +41,6 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
     """Iterations between full-state checkpoints (0: only at the end)."""
     num_seeds: int = 1
     """Train seeds seed .. seed+num_seeds-1 side by side in one process, one run directory each (README, "seeds")."""
-
     # -- skills --
     bank: Optional[str] = None
     """SelMo snapshot bank: a selmo_mjx.py run directory, its bank/ folder or manifest.json (not with --phase none)."""
@@ -65,7 +58,6 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
     """Seed of the snapshot draw; None = --seed (each seed of a study gets its own 5 skills; auto draws nothing)."""
     allow_partial_interval: bool = False
     """Accept a bank whose last snapshot lies before the interval's end (draw from what exists)."""
-
     # -- environment --
     env: str = "jaco"
     """Environment name for envs.make; must match the bank's env."""
@@ -77,7 +69,6 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
     """Parallel actors (the same as sacx_mjx.py's default, so curves share an x axis)."""
     total_env_steps: int = 20_000_000
     """Env steps (all actors together) to collect; 2e7 = 5e4 JACO episodes (as sacx_mjx.py)."""
-
     # -- replay --
     traj_len: int = 50
     """T: transitions per stored trajectory (paper: 50)."""
@@ -91,7 +82,6 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
     """Each inserted trajectory is drawn about this many times (`learner_steps`)."""
     learning_starts: int = 1000
     """Trajectories in the replay before the learner runs (never learn on a starved replay)."""
-
     # -- networks --
     policy_hidden: tuple[int, ...] = (256, 256, 128)
     """Trainable component's torso, SelMo's policy architecture [256, elu, 256, elu, 128, elu]."""
@@ -103,7 +93,6 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
     """Initial stddev of the trainable component (acme: 0.7)."""
     policy_min_scale: float = 1e-6
     """Floor of its stddev (acme: 1e-6)."""
-
     # -- MPO / RHPO (acme defaults unless noted) --
     policy_lr: float = 3e-4
     """Adam step size of high level + trainable component (paper: 3e-4)."""
@@ -141,7 +130,6 @@ class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the thre
     """KL bound of the action-penalty objective (acme: 0.001)."""
     target_update_period: int = 100
     """Learner steps between hard target-network copies (acme: 100)."""
-
     # -- evaluation --
     eval_every: int = 200_000
     """Env steps between evaluations, at each multiple (SAC-X's spacing; about 4 iterations at 1024 envs x 50 steps); also after the first and the last iteration."""
@@ -154,16 +142,7 @@ RESUMABLE = ("total_env_steps", *common.RUN_FLAGS)
 # Fields that change nothing a jitted function computes (run bookkeeping, skill choice).
 NOT_COMPUTATION = (
     *common.NOT_COMPUTATION,
-    "total_env_steps",
-    "bank",
-    "phase",
-    "early",
-    "mid",
-    "late",
-    "skill_seed",
-    "allow_partial_interval",
-    "eval_every",
-    "eval_rollouts",
+    *"total_env_steps bank phase early mid late skill_seed allow_partial_interval eval_every eval_rollouts".split(),
 )
 # The skill flags each --phase does not read.
 PHASE_IGNORES = {
@@ -194,9 +173,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 
-# =============================================================================================
-# Networks and the mixture
-# =============================================================================================
+# ==== Networks and the mixture ====
 def normalize_obs(obs: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
     """Fixed-bounds map of observations into [-1, 1], clipped (SelMo's normaliser)."""
     low, high = jnp.asarray(low), jnp.asarray(high)
@@ -303,31 +280,20 @@ class Nets(NamedTuple):
     skills: Any  # (frozen params, raw obs [..., obs]) -> (means, stds) [..., K, D], or None
 
 
-def make_skills(spec: Spec):
-    """The frozen skills' (means, stds) function of Nets.skills, or None without skills."""
-    if not spec.num_skills:
-        return None
-    s_bounds = (jnp.asarray(spec.skill_obs_low, jnp.float32), jnp.asarray(spec.skill_obs_high, jnp.float32))
+def make_nets(args: Args, spec: Spec) -> Nets:
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    low, high = f32(spec.obs_low), f32(spec.obs_high)
+    skill_bounds = (f32(spec.skill_obs_low), f32(spec.skill_obs_high))
 
     def skills(frozen, obs):
-        one = lambda p: snapshot_apply(p, obs, s_bounds, spec.skill_init_scale, spec.skill_min_scale)  # noqa: E731
+        one = lambda p: snapshot_apply(p, obs, skill_bounds, spec.skill_init_scale, spec.skill_min_scale)  # noqa: E731
         means, stds = jax.vmap(one)(jax.lax.stop_gradient(frozen))  # [K, ..., D]
         return jax.lax.stop_gradient((jnp.moveaxis(means, 0, -2), jnp.moveaxis(stds, 0, -2)))
 
-    return skills
-
-
-def make_nets(args: Args, spec: Spec) -> Nets:
-    low, high = jnp.asarray(spec.obs_low, jnp.float32), jnp.asarray(spec.obs_high, jnp.float32)
-    norm = lambda o: normalize_obs(o, low, high)  # noqa: E731
+    high_level = HighLevel(spec.num_skills + 1, tuple(args.high_level_hidden))
     comp = Policy(spec.act_size, tuple(args.policy_hidden), args.policy_init_scale, args.policy_min_scale)
-    return Nets(
-        HighLevel(spec.num_skills + 1, tuple(args.high_level_hidden)),
-        comp,
-        Critic(tuple(args.critic_hidden)),
-        norm,
-        make_skills(spec),
-    )
+    norm = lambda o: normalize_obs(o, low, high)  # noqa: E731
+    return Nets(high_level, comp, Critic(tuple(args.critic_hidden)), norm, skills if spec.num_skills else None)
 
 
 def mixture(nets: Nets, params, frozen, obs):
@@ -354,9 +320,7 @@ def deterministic_action(logits, means, stds, how: str):
     return jnp.clip(a, -1.0, 1.0)
 
 
-# =============================================================================================
-# Losses: Gaussian math, Retrace, MPO (a copy of selmo_mjx.py's; tests/test_mpo_copies.py), the RHPO M-step
-# =============================================================================================
+# ==== Losses: Gaussian math, Retrace, MPO (copies of selmo_mjx.py's: tests/test_mpo_copies.py), RHPO M-step ====
 def gaussian_log_prob(x, mean, std):
     """Log density of a diagonal Gaussian: the per-dimension terms summed over the last axis."""
     return jnp.sum(-0.5 * jnp.square((x - mean) / std) - jnp.log(std) - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
@@ -453,18 +417,7 @@ def init_duals(args: Args, act_size: int) -> Duals:
 
 
 def rhpo_policy_loss(
-    duals: Duals,
-    online_logits,
-    target_logits,
-    o_mean,
-    o_std,
-    t_mean,
-    t_std,
-    skill_means,
-    skill_stds,
-    actions,
-    q_values,
-    args: Args,
+    duals, online_logits, target_logits, o_mean, o_std, t_mean, t_std, skill_means, skill_stds, actions, q_values, args
 ):
     """RHPO M-step + duals on X states.
 
@@ -511,26 +464,13 @@ def rhpo_policy_loss(
     kl_cat = jnp.sum(jnp.exp(log_w_t) * (log_w_t - log_w_o), axis=-1, keepdims=True)  # [X, 1]
     kl_mean = gaussian_kl(t_mean, t_std, o_mean, t_std)  # [X, D]
     kl_std = gaussian_kl(t_mean, t_std, t_mean, o_std)
-    alpha_cat, alpha_mean, alpha_std = (
-        dual_value(duals.log_alpha_categorical),
-        dual_value(duals.log_alpha_mean),
-        dual_value(duals.log_alpha_stddev),
-    )
+    alpha_cat = dual_value(duals.log_alpha_categorical)
+    alpha_mean, alpha_std = dual_value(duals.log_alpha_mean), dual_value(duals.log_alpha_stddev)
     l_kl_cat, l_alpha_cat = kl_penalty_and_dual_loss(kl_cat, alpha_cat, args.epsilon_categorical)
     l_kl_mean, l_alpha_mean = kl_penalty_and_dual_loss(kl_mean, alpha_mean, args.epsilon_mean)
     l_kl_std, l_alpha_std = kl_penalty_and_dual_loss(kl_std, alpha_std, args.epsilon_stddev)
-    loss = (
-        loss_cat
-        + loss_mean
-        + loss_std
-        + l_kl_cat
-        + l_kl_mean
-        + l_kl_std
-        + l_alpha_cat
-        + l_alpha_mean
-        + l_alpha_std
-        + loss_temperature
-    )
+    loss_policy = loss_cat + loss_mean + loss_std
+    loss = loss_policy + l_kl_cat + l_kl_mean + l_kl_std + l_alpha_cat + l_alpha_mean + l_alpha_std + loss_temperature
     w = jnp.exp(log_w_o)
     stats = {
         "mpo/temperature": jnp.mean(temperature),
@@ -544,7 +484,7 @@ def rhpo_policy_loss(
         "mpo/task_component_stddev": jnp.mean(o_std),
         "mpo/q_min": jnp.mean(jnp.min(q_values, axis=0)),
         "mpo/q_max": jnp.mean(jnp.max(q_values, axis=0)),
-        "losses/policy_loss": loss_cat + loss_mean + loss_std,
+        "losses/policy_loss": loss_policy,
         "mixture/entropy": -jnp.mean(jnp.sum(w * log_w_o, -1)),
     }
     for c in range(w.shape[-1]):
@@ -552,9 +492,7 @@ def rhpo_policy_loss(
     return loss, stats
 
 
-# =============================================================================================
-# Replay: FIFO ring of whole trajectories with per-item sample counters
-# =============================================================================================
+# ==== Replay: FIFO ring of whole trajectories with per-item sample counters ====
 class Replay(NamedTuple):
     data: dict  # name -> [capacity, T, ...]
     count: jax.Array  # [capacity] times sampled
@@ -563,13 +501,9 @@ class Replay(NamedTuple):
 
 
 def replay_init(capacity: int, example: dict) -> Replay:
+    data = {k: jnp.zeros((capacity,) + v.shape, v.dtype) for k, v in example.items()}
     z = jnp.zeros((), jnp.int32)
-    return Replay(
-        {k: jnp.zeros((capacity,) + v.shape, v.dtype) for k, v in example.items()},
-        jnp.zeros((capacity,), jnp.int32),
-        z,
-        z,
-    )
+    return Replay(data, jnp.zeros((capacity,), jnp.int32), z, z)
 
 
 def replay_insert(replay: Replay, items: dict) -> Replay:
@@ -591,9 +525,7 @@ def replay_sample(replay: Replay, key, batch_size: int, max_samples: int):
     return jax.lax.top_k(scores, batch_size)[1], jnp.sum(eligible) >= batch_size
 
 
-# =============================================================================================
-# Training state, learner step, the jitted iteration
-# =============================================================================================
+# ==== Training state, learner step, the jitted iteration ====
 class TrainState(NamedTuple):
     """Every seed's state: leaves lead with the seed axis [S], except `env_state`, whose leaves lead
     with [S * N] (all seeds' envs are one batch, so the auto-reset's skip stays a lax.cond)."""
@@ -643,10 +575,11 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
     skipped (state unchanged) while the replay holds too few eligible trajectories."""
     B, T, M = args.batch_size, args.traj_len, args.num_action_samples  # M action samples per state
     policy_tx, critic_tx, dual_tx = make_optimizers(args)
-
     one_truncation = spec.episode_length >= T  # two time limits are >= episode_length steps apart
+    samples = lambda x: jnp.broadcast_to(x, (M,) + x.shape)  # noqa: E731  (one row per action sample)
+    retrace = jax.vmap(retrace_targets, in_axes=(0, 0, 0, 0, 0, 0, None))  # over the B trajectories
 
-    def losses(params, critic_params, duals, target_params, target_critic_params, frozen, batch, key):
+    def losses(params, critic_params, duals, ts: TrainState, batch, key):  # ts: the targets and the skills
         BT = B * T
         action = batch["action"].reshape(BT, -1)
         # Target mixture and critic at the E-step's states s_t plus the few next states that
@@ -655,16 +588,11 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         states, next_rows = value_rows(batch["obs"], batch["next_obs"], truncation, one_truncation)
         R = states.shape[1]
         rows = states.reshape(B * R, -1)
-        t_logits, t_means, t_stds = mixture(nets, target_params, frozen, rows)  # [B R, C(, D)]
-        sampled = mixture_sample(
-            key,
-            jnp.broadcast_to(t_logits, (M,) + t_logits.shape),
-            jnp.broadcast_to(t_means, (M,) + t_means.shape),
-            jnp.broadcast_to(t_stds, (M,) + t_stds.shape),
-        )[0]  # [M, B R, D]
+        t_logits, t_means, t_stds = mixture(nets, ts.target_params, ts.frozen, rows)  # [B R, C(, D)]
+        sampled = mixture_sample(key, samples(t_logits), samples(t_means), samples(t_stds))[0]  # [M, B R, D]
         rows_n = nets.norm(rows)
-        q_sampled = nets.critic.apply(target_critic_params, jnp.broadcast_to(rows_n, (M,) + rows_n.shape), sampled)
-        v_next = jnp.take_along_axis(jnp.mean(q_sampled, axis=0).reshape(B, R), next_rows, axis=1)
+        q_sampled = nets.critic.apply(ts.target_critic_params, samples(rows_n), sampled)
+        v_next = jnp.take_along_axis(jnp.mean(q_sampled, axis=0).reshape(B, R), next_rows, axis=1)  # [B, T]
 
         def at_s(x, axis=0):  # the rows of s_0..s_{T-1}: [.., B R, ..] -> [.., B T, ..] along `axis`
             x = x.reshape(x.shape[:axis] + (B, R) + x.shape[axis + 1 :])
@@ -678,16 +606,8 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         obs_n = at_s(rows_n)
         log_pi = mixture_log_prob(action, t_logits, t_means, t_stds)
         c = trace_coefficients(log_pi - batch["logp"].reshape(-1), args.retrace_lambda)
-        q_taken = nets.critic.apply(target_critic_params, obs_n, action)
-        g = jax.vmap(retrace_targets, in_axes=(0, 0, 0, 0, 0, 0, None))(
-            batch["reward"],
-            batch["terminal"],
-            batch["done"],
-            q_taken.reshape(B, T),
-            v_next.reshape(B, T),
-            c.reshape(B, T),
-            args.discount,
-        )
+        q_taken = nets.critic.apply(ts.target_critic_params, obs_n, action).reshape(B, T)
+        g = retrace(batch["reward"], batch["terminal"], batch["done"], q_taken, v_next, c.reshape(B, T), args.discount)
         g = jax.lax.stop_gradient(g.reshape(-1))
         q = nets.critic.apply(critic_params, obs_n, action)
         critic_loss = 0.5 * jnp.mean(jnp.square(q - g))
@@ -695,30 +615,12 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         # -- policy: RHPO on the trainable parts --
         o_logits = nets.high.apply(params["high"], obs_n)
         o_mean, o_std = nets.comp.apply(params["comp"], obs_n)
-        skill_means = t_means[:, 1:] if spec.num_skills else None
-        skill_stds = t_stds[:, 1:] if spec.num_skills else None
+        skills = (t_means[:, 1:], t_stds[:, 1:]) if spec.num_skills else (None, None)  # the frozen components
         loss, stats = rhpo_policy_loss(
-            duals,
-            o_logits,
-            t_logits,
-            o_mean,
-            o_std,
-            t_means[:, 0],
-            t_stds[:, 0],
-            skill_means,
-            skill_stds,
-            sampled,
-            q_improve,
-            args,
+            duals, o_logits, t_logits, o_mean, o_std, t_means[:, 0], t_stds[:, 0], *skills, sampled, q_improve, args
         )
-        stats.update(
-            {
-                "losses/critic_loss": critic_loss,
-                "critic/q_mean": jnp.mean(q),
-                "critic/target_mean": jnp.mean(g),
-                "critic/retrace_c_mean": jnp.mean(c),
-            }
-        )
+        stats.update({"losses/critic_loss": critic_loss, "critic/q_mean": jnp.mean(q)})
+        stats.update({"critic/target_mean": jnp.mean(g), "critic/retrace_c_mean": jnp.mean(c)})
         return loss + critic_loss, stats
 
     grad_fn = jax.grad(losses, argnums=(0, 1, 2), has_aux=True)
@@ -731,16 +633,7 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         def update(ts):
             batch = {k: v[idx] for k, v in ts.replay.data.items()}
             replay = ts.replay._replace(count=ts.replay.count.at[idx].add(1))
-            (g_pi, g_q, g_dual), stats = grad_fn(
-                ts.params,
-                ts.critic_params,
-                ts.duals,
-                ts.target_params,
-                ts.target_critic_params,
-                ts.frozen,
-                batch,
-                k_loss,
-            )
+            (g_pi, g_q, g_dual), stats = grad_fn(ts.params, ts.critic_params, ts.duals, ts, batch, k_loss)
             up, policy_opt = policy_tx.update(g_pi, ts.policy_opt, ts.params)
             params = optax.apply_updates(ts.params, up)
             up, critic_opt = critic_tx.update(g_q, ts.critic_opt, ts.critic_params)
@@ -748,6 +641,7 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
             up, dual_opt = dual_tx.update(g_dual, ts.dual_opt, ts.duals)
             duals = clip_duals(optax.apply_updates(ts.duals, up))
             steps = ts.learner_steps + 1
+            copy = lambda new, old: optax.periodic_update(new, old, steps, args.target_update_period)  # noqa: E731
             return ts._replace(
                 params=params,
                 critic_params=critic_params,
@@ -757,10 +651,8 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
                 dual_opt=dual_opt,
                 replay=replay,
                 learner_steps=steps,
-                target_params=optax.periodic_update(params, ts.target_params, steps, args.target_update_period),
-                target_critic_params=optax.periodic_update(
-                    critic_params, ts.target_critic_params, steps, args.target_update_period
-                ),
+                target_params=copy(params, ts.target_params),
+                target_critic_params=copy(critic_params, ts.target_critic_params),
             ), stats
 
         def skip(ts):
@@ -770,11 +662,6 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
         return ts, (ok, stats)
 
     return step
-
-
-def _masked_mean(stats: dict, ok):
-    n = jnp.maximum(jnp.sum(ok), 1)
-    return {k: jnp.sum(jnp.where(ok, v, 0.0)) / n for k, v in stats.items()}
 
 
 class Learner(NamedTuple):
@@ -789,7 +676,7 @@ class Learner(NamedTuple):
 @common.cached_per_computation(NOT_COMPUTATION)
 def get_learner(args: Args, spec: Spec):
     """(env, Learner) of `args` and the skills' `spec`, built once per process for each computation config."""
-    env = make_env(args)
+    env = common.make_env(args)
     if args.task not in env.task_names:
         raise ValueError(f"unknown task {args.task!r} for env {args.env!r}; its tasks: {env.task_names}")
     return env, make_learner(args, env, spec)
@@ -811,16 +698,8 @@ def make_learner(args: Args, env, spec: Spec) -> Learner:
         env_state = train_env.reset(jax.random.split(k_env, N))
         params, critic_params, duals = init_learner_params(args, spec, nets, k_net)
         f32 = lambda *s: jnp.zeros((T,) + s, jnp.float32)  # noqa: E731
-        traj = dict(
-            obs=f32(spec.obs_size),
-            action=f32(spec.act_size),
-            logp=f32(),
-            next_obs=f32(spec.obs_size),
-            reward=f32(),
-            terminal=f32(),
-            done=f32(),
-            component=jnp.zeros((T,), jnp.int32),
-        )
+        traj = dict(obs=f32(spec.obs_size), next_obs=f32(spec.obs_size), action=f32(spec.act_size))  # as `collect`'s
+        traj.update({k: f32() for k in ("logp", "reward", "terminal", "done")}, component=jnp.zeros((T,), jnp.int32))
         return TrainState(
             env_state,
             jnp.zeros((N,)),
@@ -887,7 +766,8 @@ def make_learner(args: Args, env, spec: Spec) -> Learner:
         key, k_learn = jax.random.split(ts.key)
         ts = ts._replace(key=key, replay=replay_insert(ts.replay, traj))
         ts, (ok, stats) = jax.lax.scan(learner_step, ts, jax.random.split(k_learn, K))
-        metrics = _masked_mean(stats, ok)
+        n = jnp.maximum(jnp.sum(ok), 1)
+        metrics = {k: jnp.sum(jnp.where(ok, v, 0.0)) / n for k, v in stats.items()}  # over the steps that ran
         metrics.update(
             {
                 "perf/learner_updates": jnp.sum(ok),
@@ -917,9 +797,7 @@ def make_learner(args: Args, env, spec: Spec) -> Learner:
     return Learner(jax.jit(init), jax.jit(iteration, donate_argnums=0), eval_policy, K)
 
 
-# =============================================================================================
-# Skills: K frozen snapshots from a SelMo bank
-# =============================================================================================
+# ==== Skills: K frozen snapshots from a SelMo bank ====
 class Skills(NamedTuple):
     """The frozen components: stacked snapshot params (leading axis K) and how to run them."""
 
@@ -937,15 +815,6 @@ class Skills(NamedTuple):
         return len(self.indices)
 
 
-def resolve_bank_path(path: str) -> str:
-    """A selmo run directory -> its bank/; a manifest.json -> its folder; else `path` itself."""
-    if os.path.isfile(path):
-        return os.path.dirname(os.path.abspath(path))
-    if os.path.isdir(os.path.join(path, "bank")):
-        return os.path.join(path, "bank")
-    return path
-
-
 def _snapshot_scales(cfg: dict) -> tuple[float, float]:
     """The snapshots' Gaussian-head constants (init_scale, min_scale) from their bank's config."""
     return float(cfg.get("policy_init_scale", 0.7)), float(cfg.get("policy_min_scale", 1e-6))
@@ -954,39 +823,6 @@ def _snapshot_scales(cfg: dict) -> tuple[float, float]:
 def phase_interval(args: Args) -> Optional[tuple[int, int]]:
     """The episode interval of --phase early, mid or late; None for auto and none."""
     return tuple(getattr(args, args.phase)) if args.phase in ("early", "mid", "late") else None
-
-
-def bank_behaviour(path: str, bank: common.Bank, args: Args) -> np.ndarray:
-    """[snapshots, 2F] behaviour descriptors of the bank at `path`: the behaviour.csv that selmo_mjx.py's
-    evaluation wrote beside it, if it holds these snapshots; else evaluated here (common's protocol,
-    the SelMo run's seed and rollouts, on this run's env), which says so in one line."""
-    csv_path = os.path.join(os.path.dirname(os.path.abspath(path)), common.BEHAVIOUR_CSV)
-    found = os.path.exists(csv_path)
-    if found:
-        table = common.read_behaviour_csv(csv_path)
-        if np.array_equal(table.episodes, bank.episodes):
-            return table.descriptors
-    cfg = bank.config or {}
-    rollouts = int(cfg.get("eval_rollouts", 20))
-    print(
-        f"{csv_path} {'holds other snapshots' if found else 'not found'}: evaluating {len(bank)} snapshots x "
-        f"{rollouts} rollouts for their behaviour (selmo_mjx.py --evaluate RUN writes it for reuse)",
-        file=sys.stderr,
-    )
-    bounds = (jnp.asarray(bank.obs_low), jnp.asarray(bank.obs_high))
-    scales = _snapshot_scales(cfg)
-
-    def policy(params, obs):  # the snapshot's clipped mean, as selmo_mjx.py evaluates it
-        return jnp.clip(snapshot_apply(params, obs, bounds, *scales)[0], -1.0, 1.0)
-
-    return common.evaluate_policies(
-        make_env(args),
-        policy,
-        bank.params,
-        jax.random.PRNGKey(int(cfg.get("seed", 1))),
-        rollouts,
-        snapshot_chunk=cfg.get("eval_snapshot_chunk") or None,
-    )["behaviour"]
 
 
 def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
@@ -999,21 +835,8 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
             f"--phase {args.phase} needs --bank (a selmo_mjx.py run directory or bank); "
             "use --phase none for the no-skill baseline"
         )
-    path = resolve_bank_path(args.bank)
-    bank = common.load_bank(path, expected_env=args.env)  # BankError (a ValueError) says why
-    if len(bank) == 0 or bank.params is None:
-        raise ValueError(f"snapshot bank {path} is empty")
-    p = bank.params["params"]
-    try:
-        out_dim = int(p["mean"]["kernel"].shape[-1])
-        in_dim = int(p["hidden_0"]["kernel"].shape[-2])
-    except (KeyError, TypeError, IndexError):
-        raise ValueError(f"snapshot bank {path} is damaged (its parameters are not a selmo_mjx Policy)") from None
-    if out_dim != act_size or in_dim != obs_size:
-        raise ValueError(
-            f"snapshot bank {path} holds policies for obs {in_dim} / actions {out_dim}, "
-            f"env {args.env!r} has obs {obs_size} / actions {act_size}"
-        )
+    path, bank = common.load_policy_bank(args.bank, args.env, obs_size, act_size)  # BankError says why
+    scales = _snapshot_scales(bank.config or {})
     if args.phase == "auto":
         later = int(np.sum(bank.episodes != 0))  # checked before an evaluation of the bank
         if later < args.num_skills:
@@ -1021,7 +844,13 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
                 f"snapshot bank has {later} snapshots besides the initial policy, "
                 f"--num-skills {args.num_skills} needs at least {args.num_skills}"
             )
-        idx = common.auto_skill_indices(bank.episodes, bank_behaviour(path, bank, args), args.num_skills)
+        bounds = (jnp.asarray(bank.obs_low), jnp.asarray(bank.obs_high))
+
+        def policy(params, obs):  # the snapshot's clipped mean, as selmo_mjx.py evaluates it
+            return jnp.clip(snapshot_apply(params, obs, bounds, *scales)[0], -1.0, 1.0)
+
+        behaviour = common.bank_behaviour(path, bank, common.make_env(args), policy)  # read, else evaluated
+        idx = common.auto_skill_indices(bank.episodes, behaviour, args.num_skills)
     else:
         seed = args.seed if args.skill_seed is None else args.skill_seed
         idx = common.interval_skill_indices(
@@ -1034,40 +863,21 @@ def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
         tuple(int(bank.episodes[i]) for i in idx),
         np.asarray(bank.obs_low, np.float32),
         np.asarray(bank.obs_high, np.float32),
-        *_snapshot_scales(bank.config or {}),
+        *scales,
         path,
     )
 
 
-# =============================================================================================
-# Training loop
-# =============================================================================================
+# ==== Training loop ====
 def validate_args(args: Args) -> None:
     """One-line ValueError for settings that cannot run."""
     common.check_flags(
         args,
-        positive=[
-            "num_seeds",
-            "num_envs",
-            "total_env_steps",
-            "traj_len",
-            "replay_size",
-            "batch_size",
-            "max_samples_per_traj",
-            "num_action_samples",
-            "target_update_period",
-            "eval_every",
-            "eval_rollouts",
-            "samples_per_insert",
-            "policy_lr",
-            "critic_lr",
-            "dual_lr",
-            "epsilon",
-            "epsilon_mean",
-            "epsilon_stddev",
-            "epsilon_categorical",
-            "policy_init_scale",
-        ],
+        positive=(
+            "num_seeds num_envs total_env_steps traj_len replay_size batch_size max_samples_per_traj num_action_samples "
+            "target_update_period eval_every eval_rollouts samples_per_insert policy_lr critic_lr dual_lr epsilon "
+            "epsilon_mean epsilon_stddev epsilon_categorical policy_init_scale"
+        ).split(),
         non_negative=["checkpoint_every", "checkpoint_every_s"],
         unit_interval=["discount", "retrace_lambda"],
     )
@@ -1080,16 +890,9 @@ def validate_args(args: Args) -> None:
             raise ValueError(f"--{phase} interval must satisfy 0 <= lo < hi, got ({lo}, {hi})")
 
 
-def make_env(args: Args):
-    overrides = {} if args.episode_length is None else {"episode_length": args.episode_length}
-    return envs.make(args.env, **overrides)
-
-
 def make_spec(args: Args, env, skills: Skills) -> Spec:
     low, high = env.observation_bounds
-    shapes = ()
-    if skills.num:
-        shapes = tuple(tuple(np.shape(x)[1:]) for x in jax.tree.leaves(skills.params))
+    shapes = tuple(tuple(np.shape(x)[1:]) for x in jax.tree.leaves(skills.params))  # () without skills
     return Spec(
         int(env.observation_size),
         int(env.action_size),
@@ -1116,6 +919,19 @@ SKILLS_JSON = "skills.json"
 """The skills a run was started with (bank, phase, positions, episodes, digest), in its run directory."""
 
 
+def write_skills(run_dir: str, skills: Skills, args: Args) -> None:
+    """`run_dir`/SKILLS_JSON: the bank, phase, interval, bank positions, episodes and digest of `skills`."""
+    record = dict(
+        bank=skills.bank_path and os.path.abspath(skills.bank_path),
+        phase=args.phase,
+        interval=phase_interval(args),
+        indices=list(skills.indices),
+        episodes=list(skills.episodes),
+        digest=_tree_digest(skills.params),
+    )
+    common.atomic_write_text(os.path.join(run_dir, SKILLS_JSON), json.dumps(record, indent=2))
+
+
 def check_skills(run_dir: str, skills: Skills) -> None:
     """Refuses (one line) to resume `run_dir` with skills other than those its SKILLS_JSON records,
     before anything is built: the bank changed or moved since the run started."""
@@ -1130,12 +946,6 @@ def check_skills(run_dir: str, skills: Skills) -> None:
             f"the bank's snapshots {list(skills.indices)} differ from the skills {run_dir} was trained "
             f"with ({SKILLS_JSON}; bank changed or moved?)"
         )
-
-
-def seed_state(ts: TrainState, i: int, num_envs: int) -> TrainState:
-    """Seed i of a several-seed state, shaped as a one-seed state (what its checkpoint holds)."""
-    env_state = jax.tree.map(lambda x: x[i * num_envs : (i + 1) * num_envs], ts.env_state)
-    return jax.tree.map(lambda x: x[i : i + 1], ts._replace(env_state=None))._replace(env_state=env_state)
 
 
 def stack_skills(skills: Sequence[Skills]):
@@ -1155,33 +965,18 @@ def ignored(args: Args) -> list[str]:
     notes = common.ignored_flags(
         args, PHASE_IGNORES[args.phase], why.get(args.phase, f"--phase {args.phase} draws from --{args.phase}")
     )
-    if args.learning_starts > args.replay_size:
-        notes.append(
-            f"--learning-starts {args.learning_starts} exceeds --replay-size {args.replay_size}: the learner "
-            "starts once the replay is full"
-        )
-    return notes
+    return notes + common.learning_starts_note(args)
 
 
 def train(args: Args, progress: bool = True) -> str:
-    """Run (or resume) an RHPO experiment; returns its (first seed's) run directory. A resume
-    (`args.resume`) takes every field from the run's config.json except the RESUMABLE ones, which
-    come from `args` (`parse_args` gives them the run's values unless a command line sets them).
-    SIGINT or SIGTERM stops the run after the iteration in flight, with a checkpoint, and raises
-    common.Stopped."""
-    resuming = args.resume is not None
-    if resuming:  # every check a resume can fail, before anything is built: seconds, not a compile
-        args = common.resumed_args(args, "rhpo_mjx.py", RESUMABLE)
-        step, _ = common.checkpoint_to_resume(args.resume, "rhpo_mjx.py")
-    else:
-        common.check_run_root(args.run_root)
+    """Run (or resume: `args.resume`, whose config.json gives all but the RESUMABLE fields) an RHPO
+    experiment; returns its (first seed's) run directory. SIGINT or SIGTERM stops the run after the
+    iteration in flight, with a checkpoint, and raises common.Stopped."""
     if args.exp_name is None:
         args = dataclasses.replace(args, exp_name=f"rhpo_{args.phase}")
-    validate_args(args)
-    if not resuming:
-        for line in ignored(args):
-            print(f"rhpo_mjx.py: {line}", file=sys.stderr)
-    env = make_env(args)  # unknown env / bad override -> ValueError
+    args, step, _ = common.start_run(args, "rhpo_mjx.py", RESUMABLE, validate_args, ignored)
+    resuming = args.resume is not None
+    env = common.make_env(args)  # unknown env / bad override -> ValueError
     # Each seed as a run of its own: its config (what a resume of its directory reads) and skills.
     seed_args = common.per_seed(args)
     if args.phase == "auto":  # the same skills for every seed: chosen (maybe evaluating the bank) once
@@ -1190,40 +985,13 @@ def train(args: Args, progress: bool = True) -> str:
         skills = [load_skills(a, env.observation_size, env.action_size) for a in seed_args]
     if resuming:
         check_skills(args.resume, skills[0])
-    spec = make_spec(args, env, skills[0])
-    env, learner = get_learner(args, spec)
+    env, learner = get_learner(args, make_spec(args, env, skills[0]))
     run_dirs = [args.resume] if resuming else common.new_run_dirs(args, seed_args)
     if not resuming:
         for run_dir, sk in zip(run_dirs, skills):
-            common.atomic_write_text(
-                os.path.join(run_dir, SKILLS_JSON),
-                json.dumps(
-                    dict(
-                        bank=sk.bank_path and os.path.abspath(sk.bank_path),
-                        phase=args.phase,
-                        interval=phase_interval(args),
-                        indices=list(sk.indices),
-                        episodes=list(sk.episodes),
-                        digest=_tree_digest(sk.params),
-                    ),
-                    indent=2,
-                ),
-            )
-
+            write_skills(run_dir, sk, args)
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
-    ts = learner.init(keys, stack_skills(skills))
-    host = dict(
-        iteration=0,
-        env_steps=0,
-        wall_time=0.0,
-        episodes=[0] * args.num_seeds,
-        rows=[[] for _ in seed_args],
-        eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 7)).tolist(),
-    )
-    if resuming:
-        ts, saved = common.restore_checkpoint(run_dirs[0], ts, "rhpo_mjx.py", step)
-        host.update(saved, episodes=[saved["episodes"]], rows=[saved["rows"]])
-        common.write_run_config(run_dirs[0], args)  # with the flags this resume changed, for the next one
+    ts, host = common.curve_state(args, learner.init(keys, stack_skills(skills)), "rhpo_mjx.py", step, eval_salt=7)
 
     with common.session(seed_args, run_dirs, "rhpo_mjx.py", resuming, progress) as run:
         if not resuming:
@@ -1231,84 +999,36 @@ def train(args: Args, progress: bool = True) -> str:
                 w.add_text(
                     "skills", f"phase {args.phase}, bank positions {list(sk.indices)}, episodes {list(sk.episodes)}"
                 )
-        steps_per_iter = args.num_envs * args.traj_len  # per seed
-        total_iters = math.ceil(args.total_env_steps / steps_per_iter)
         iteration_fn = run.compiled(learner.iteration, ts, step=host["iteration"])
         for run_dir, sk in zip(run_dirs, skills):
             print(f"run {run_dir}: phase {args.phase}, skills at episodes {list(sk.episodes)}", file=sys.stderr)
-        print(
-            f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, {learner.learner_steps} learner "
-            f"steps per seed and iteration, {total_iters} iterations",
-            file=sys.stderr,
-        )
-
-        def evaluate(ts):
-            key, k_eval = jax.random.split(jnp.asarray(host["eval_key"], jnp.uint32))
-            host["eval_key"] = np.asarray(key).tolist()
-            res = common.evaluate_policies(
-                env, learner.eval_policy, {"params": ts.params, "frozen": ts.frozen}, k_eval, args.eval_rollouts
-            )
-            common.log_learning_curves(
-                run_dirs,
-                run.writers,
-                host["rows"],
-                res,
-                args.task,
-                env.task_names,
-                host["env_steps"],
-                host["episodes"],
-                host["wall_time"],
-            )
-            return float(np.mean(res[f"{args.task}_mean"]))
-
-        def checkpoint(it):
-            run.checkpoint(
-                it,
-                (
-                    (seed_state(ts, i, args.num_envs), dict(host, episodes=host["episodes"][i], rows=host["rows"][i]))
-                    for i in range(len(run_dirs))
-                ),
-            )
-
+        steps, total, bar = common.env_step_progress(run, host, f"{learner.learner_steps} learner steps")
         start_iteration = host["iteration"]
-        bar = run.progress_bar(
-            total_iters * steps_per_iter * args.num_seeds,
-            min(host["iteration"], total_iters) * steps_per_iter * args.num_seeds,
-            unit="step",
-            unit_scale=True,
-        )
         last_return = host["rows"][0][-1]["eval_return_mean"] if host["rows"][0] else None
         run.started = True
-        while host["iteration"] < total_iters and not run.stop_signal():
+        while host["iteration"] < total and not run.stop_signal():
             t_start = time.time()
             ts, metrics = iteration_fn(ts)
             metrics = jax.device_get(metrics)  # the one host round trip of an iteration
             dt = time.time() - t_start
-            run.iteration_s = dt
-            host["iteration"] += 1
-            host["env_steps"] += steps_per_iter
-            host["wall_time"] += dt
-            it, x = host["iteration"], host["env_steps"]
-            updates = float(np.sum(metrics["perf/learner_updates"]))  # all seeds'
+            it, x = common.count_iteration(host, steps, dt)
             for i, w in enumerate(run.writers):
                 host["episodes"][i] += int(round(float(metrics["charts/episodes_this_iter"][i])))
                 for k, v in metrics.items():
                     w.add_scalar(k, float(v[i]), x)
                 w.add_scalar("charts/episodes", host["episodes"][i], x)
-            run.log_perf(x, dt, steps_per_iter * args.num_seeds, updates=updates)
-            if common.eval_due(x, steps_per_iter, args.eval_every, it, total_iters):
-                last_return = evaluate(ts)
-            if run.checkpoint_due(it) and it < total_iters and not run.stop_signal():
-                checkpoint(it)
-            bar.update(steps_per_iter * args.num_seeds)
-            bar.set_postfix(
-                sps=f"{steps_per_iter * args.num_seeds / dt:.0f}",
-                ups=f"{updates / dt:.1f}",
-                ep=host["episodes"][0],
-                ret="-" if last_return is None else f"{last_return:.1f}",
-            )
+            if common.eval_due(x, steps, args.eval_every, it, total):
+                policies = {"params": ts.params, "frozen": ts.frozen}
+                last_return = common.evaluate_seeds(
+                    run, host, env, learner.eval_policy, policies, args.task, env.task_names
+                )
+            updates = float(np.sum(metrics["perf/learner_updates"]))  # all seeds'
+            ret = "-" if last_return is None else f"{last_return:.1f}"
+            common.show_progress(run, bar, host, steps, dt, updates, ret=ret)
+            if run.checkpoint_due(it) and it < total and not run.stop_signal():
+                run.checkpoint(it, common.seed_checkpoints(ts, host, args.num_envs))
         if host["iteration"] != start_iteration or not resuming:
-            checkpoint(host["iteration"])
+            run.checkpoint(host["iteration"], common.seed_checkpoints(ts, host, args.num_envs))
     run.raise_if_stopped(host["iteration"])
     return run_dirs[0]
 

@@ -7,21 +7,19 @@ Intentions are the main task (index 0) followed by the auxiliaries; each has a p
 head on shared torsos of SelMo's sizes. Every actor follows the intention its scheduler picked,
 anew every `schedule_period` steps of its episode: SAC-U uniformly, SAC-Q by a Boltzmann draw over
 a table of the main-task return after each slot (`schedule_choose`, simpler than the paper's
-history-indexed table). All actors write T-step segments with every intention's reward and the
-behaviour log-prob into one FIFO replay (`init_replay`).
+history-indexed table), into one FIFO replay of T-step segments with every intention's reward.
 
-One jitted `iteration` (state donated, vmapped over --num-seeds) collects T steps, inserts them,
-and, once the replay holds `learning_starts` segments, runs K = 32 * num_envs / batch_size learner
-steps in a lax.scan. Every intention learns off-policy on its own reward: Retrace for the critic,
-MPO with decoupled mean and stddev KL duals for the policy, vmapped over intentions. MPO rather than
-SAC's entropy step, so that Fig 5 compares hand-designed auxiliaries with SelMo skills, not two
-optimisers; the MPO, Retrace and Gaussian pieces copy selmo_mjx.py's (tests/test_mpo_copies.py).
+One jitted `iteration` (state donated, vmapped over --num-seeds) collects T steps and, once the
+replay holds `learning_starts` segments, runs K learner steps in a lax.scan: every intention learns
+off-policy on its own reward, Retrace for the critic and MPO with decoupled mean and stddev KL duals
+for the policy. MPO rather than SAC's entropy step, so that Fig 5 compares hand-designed auxiliaries
+with SelMo skills, not two optimisers; the MPO, Retrace and Gaussian pieces copy selmo_mjx.py's
+(tests/test_mpo_copies.py).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 import time
 import warnings
@@ -30,9 +28,7 @@ from typing import Any, Literal, NamedTuple, Optional, Sequence
 import common
 
 
-# ===============================================================================================
-# Config
-# ===============================================================================================
+# ==== Config ====
 @dataclasses.dataclass
 class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the three scripts share, then SAC-X's
     exp_name: str = "sacx"
@@ -154,13 +150,10 @@ import envs  # noqa: E402
 import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 
-# ===============================================================================================
-# Networks
-# ===============================================================================================
+# ==== Networks ====
 class MultiDense(nn.Module):
     """One dense layer per intention: (..., heads, in) -> (..., heads, out)."""
 
@@ -231,30 +224,18 @@ class Spec:
 
 
 def make_networks(args: Args, spec: Spec):
-    policy = Policy(
-        spec.action_dim,
-        spec.num_intentions,
-        args.policy_torso,
-        args.policy_head,
-        args.policy_init_scale,
-        args.policy_min_scale,
-    )
-    critic = Critic(spec.num_intentions, args.critic_torso, args.critic_head)
-    return policy, critic
+    scales = (args.policy_init_scale, args.policy_min_scale)
+    policy = Policy(spec.action_dim, spec.num_intentions, args.policy_torso, args.policy_head, *scales)
+    return policy, Critic(spec.num_intentions, args.critic_torso, args.critic_head)
 
 
 def normaliser(obs_bounds):
+    """obs -> obs mapped from its bounds into [-1, 1], clipped (selmo_mjx's normaliser)."""
     low, high = (jnp.asarray(b, jnp.float32) for b in obs_bounds)
-
-    def normalise(obs):
-        return jnp.clip(2.0 * (obs - low) / (high - low) - 1.0, -1.0, 1.0)
-
-    return normalise
+    return lambda obs: jnp.clip(2.0 * (obs - low) / (high - low) - 1.0, -1.0, 1.0)
 
 
-# ===============================================================================================
-# Losses: Gaussian math, Retrace, decoupled MPO (a copy of selmo_mjx.py's; tests/test_mpo_copies.py)
-# ===============================================================================================
+# ==== Losses: Gaussian math, Retrace, decoupled MPO (a copy of selmo_mjx.py's; tests/test_mpo_copies.py) ====
 def gaussian_log_prob(x, mean, std):
     """Log density of a diagonal Gaussian: the per-dimension terms summed over the last axis."""
     return jnp.sum(-0.5 * jnp.square((x - mean) / std) - jnp.log(std) - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
@@ -383,9 +364,7 @@ def clip_duals(duals: Duals) -> Duals:
     return jax.tree.map(lambda x: jnp.maximum(x, _MIN_LOG_DUAL), duals)
 
 
-# ===============================================================================================
-# Replay: FIFO of T-step segments, sampled uniformly
-# ===============================================================================================
+# ==== Replay: FIFO of T-step segments, sampled uniformly ====
 def init_replay(args: Args, spec: Spec):
     c, t = args.replay_size, args.traj_len
     z = lambda *shape, dtype=jnp.float32: jnp.zeros((c, t) + shape, dtype)  # noqa: E731
@@ -416,9 +395,7 @@ def replay_sample(replay, key, batch_size):
     return jax.tree.map(lambda buf: buf[idx], replay["data"])
 
 
-# ===============================================================================================
-# Scheduler (per actor)
-# ===============================================================================================
+# ==== Scheduler (per actor) ====
 def init_scheduler(args: Args, spec: Spec, num_envs: int):
     slots = num_slots(args, spec)
     return {
@@ -477,9 +454,7 @@ def schedule_observe(sched, slot, main_reward, done, args: Args):
     }
 
 
-# ===============================================================================================
-# Learner and the jitted iteration
-# ===============================================================================================
+# ==== Learner and the jitted iteration ====
 def make_optimizers(args: Args):
     """(policy, critic, dual) optimisers: Adam after global-norm clipping, as in selmo_mjx."""
     clip = optax.clip_by_global_norm(args.grad_norm_clip)
@@ -599,6 +574,7 @@ def make_learner_update(args: Args, spec: Spec, normalise):
         upd, opt_duals = dual_opt.update(grads["duals"], mpo["opt_duals"])
         duals = clip_duals(optax.apply_updates(mpo["duals"], upd))  # acme's floor of -18
         steps = mpo["steps"] + 1
+        copy = lambda new, old: optax.periodic_update(new, old, steps, args.target_update_period)  # noqa: E731
         new = {
             "policy": policy_params,
             "critic": critic_params,
@@ -607,12 +583,8 @@ def make_learner_update(args: Args, spec: Spec, normalise):
             "opt_critic": opt_critic,
             "opt_duals": opt_duals,
             "steps": steps,
-            "target_policy": optax.periodic_update(
-                policy_params, mpo["target_policy"], steps, args.target_update_period
-            ),
-            "target_critic": optax.periodic_update(
-                critic_params, mpo["target_critic"], steps, args.target_update_period
-            ),
+            "target_policy": copy(policy_params, mpo["target_policy"]),
+            "target_critic": copy(critic_params, mpo["target_critic"]),
         }
         return new, metrics
 
@@ -620,11 +592,9 @@ def make_learner_update(args: Args, spec: Spec, normalise):
 
 
 def learner_steps_per_iteration(args: Args) -> int:
-    """K = round(samples_per_insert * num_envs / batch_size) (num_envs new trajectories per iteration),
-    unless --learner-steps sets it."""
-    if args.learner_steps > 0:
-        return args.learner_steps
-    return max(1, round(args.samples_per_insert * args.num_envs / args.batch_size))
+    """K: --learner-steps, else round(samples_per_insert * num_envs / batch_size) (num_envs new
+    trajectories per iteration)."""
+    return args.learner_steps or max(1, round(args.samples_per_insert * args.num_envs / args.batch_size))
 
 
 class Learner(NamedTuple):
@@ -733,18 +703,11 @@ def make_learner(args: Args, env) -> Learner:
         for i, name in enumerate(spec.intentions):
             metrics[f"train_return/{name}"] = returns[:, i] / jnp.maximum(episodes, 1.0)
             metrics[f"schedule_fraction/{name}"] = jnp.mean(segments["intention"] == i, axis=(1, 2))
-        for h in range(carry[1]["q_table"].shape[1]):
+        env_state, sched, ep_return = carry
+        for h in range(sched["q_table"].shape[1]):
             for i, name in enumerate(spec.intentions):
-                metrics[f"sacq_table/slot{h}_{name}"] = carry[1]["q_table"][:, h, i]
-        new_state = {
-            "mpo": mpo,
-            "replay": replay,
-            "env": carry[0],
-            "sched": carry[1],
-            "ep_return": carry[2],
-            "key": key,
-        }
-        return new_state, metrics
+                metrics[f"sacq_table/slot{h}_{name}"] = sched["q_table"][:, h, i]
+        return dict(mpo=mpo, replay=replay, env=env_state, sched=sched, ep_return=ep_return, key=key), metrics
 
     def eval_policy(policy_params, obs):
         """The deterministic main-task policy (intention 0's mean) for one observation."""
@@ -756,56 +719,24 @@ def make_learner(args: Args, env) -> Learner:
 @common.cached_per_computation(NOT_COMPUTATION)
 def get_learner(args: Args):
     """(env, Learner) of `args`, built once per process for each computation config."""
-    env = make_env(args)
+    env = common.make_env(args)
     return env, make_learner(args, env)
 
 
-# ===============================================================================================
-# Training loop
-# ===============================================================================================
+# ==== Training loop ====
 def validate_args(args: Args) -> None:
     """One-line ValueError for settings that cannot run (before anything is built or written)."""
     common.check_flags(
         args,
-        positive=[
-            "num_seeds",
-            "num_envs",
-            "total_env_steps",
-            "traj_len",
-            "replay_size",
-            "batch_size",
-            "schedule_period",
-            "samples_per_insert",
-            "target_update_period",
-            "num_action_samples",
-            "epsilon",
-            "epsilon_mean",
-            "epsilon_stddev",
-            "policy_lr",
-            "critic_lr",
-            "dual_lr",
-            "sacq_lr",
-            "sacq_temperature",
-            "policy_init_scale",
-            "eval_every",
-            "eval_rollouts",
-        ],
-        non_negative=[
-            "episode_length",
-            "learner_steps",
-            "learning_starts",
-            "checkpoint_every",
-            "checkpoint_every_s",
-            "policy_min_scale",
-        ],
+        positive=(
+            "num_seeds num_envs total_env_steps traj_len replay_size batch_size schedule_period samples_per_insert "
+            "target_update_period num_action_samples epsilon epsilon_mean epsilon_stddev policy_lr critic_lr dual_lr "
+            "sacq_lr sacq_temperature policy_init_scale eval_every eval_rollouts"
+        ).split(),
+        non_negative="episode_length learner_steps learning_starts checkpoint_every checkpoint_every_s policy_min_scale".split(),
         unit_interval=["discount", "retrace_lambda", "sacq_epsilon"],
     )
     common.check_seeds_and_replay(args)
-
-
-def make_env(args: Args):
-    overrides = {"episode_length": args.episode_length} if args.episode_length else {}
-    return envs.make(args.env, **overrides)
 
 
 def make_spec(args: Args, env) -> Spec:
@@ -816,12 +747,6 @@ def make_spec(args: Args, env) -> Spec:
     if len(set(intentions)) != len(intentions):
         raise ValueError(f"intentions must be distinct, got {intentions}")
     return Spec(env.observation_size, env.action_size, intentions, env.episode_length)
-
-
-def seed_state(state, i: int, num_envs: int):
-    """Seed i of a several-seed state, shaped as a one-seed state (what its checkpoint holds)."""
-    rest = jax.tree.map(lambda x: x[i : i + 1], {k: v for k, v in state.items() if k != "env"})
-    return {**rest, "env": jax.tree.map(lambda x: x[i * num_envs : (i + 1) * num_envs], state["env"])}
 
 
 def ignored(args: Args) -> list[str]:
@@ -837,12 +762,7 @@ def ignored(args: Args) -> list[str]:
         ("samples_per_insert",) if args.learner_steps else (),
         f"--learner-steps {args.learner_steps} sets the learner steps",
     )
-    if args.learning_starts > args.replay_size:
-        notes.append(
-            f"--learning-starts {args.learning_starts} exceeds --replay-size {args.replay_size}: the learner "
-            "starts once the replay is full"
-        )
-    return notes
+    return notes + common.learning_starts_note(args)
 
 
 def learns(args: Args, iteration: int) -> bool:
@@ -853,120 +773,53 @@ def learns(args: Args, iteration: int) -> bool:
 
 
 def train(args: Args, progress: bool = True) -> str:
-    """Runs (or resumes) an experiment; returns its (first seed's) run directory. A resume
-    (`args.resume`) takes every field from the run's config.json except the RESUMABLE ones, which
-    come from `args` (`parse_args` gives them the run's values unless a command line sets them).
-    SIGINT or SIGTERM stops the run after the iteration in flight, with a checkpoint, and raises
-    common.Stopped."""
+    """Runs (or resumes: `args.resume`, whose config.json gives all but the RESUMABLE fields) an
+    experiment; returns its (first seed's) run directory. SIGINT or SIGTERM stops the run after the
+    iteration in flight, with a checkpoint, and raises common.Stopped."""
+    args, step, _ = common.start_run(args, "sacx_mjx.py", RESUMABLE, validate_args, ignored)
     resuming = args.resume is not None
-    if resuming:  # every check a resume can fail, before anything is built: seconds, not a compile
-        args = common.resumed_args(args, "sacx_mjx.py", RESUMABLE)
-        step, _ = common.checkpoint_to_resume(args.resume, "sacx_mjx.py")
-    else:
-        common.check_run_root(args.run_root)
-    validate_args(args)
-    if not resuming:
-        for line in ignored(args):
-            print(f"sacx_mjx.py: {line}", file=sys.stderr)
     env, learner = get_learner(args)  # unknown env or task -> ValueError, before a run directory is made
     spec, k = learner.spec, learner.learner_steps
     # Each seed as a run of its own: the config its directory records (and a resume of it reads).
     seed_args = common.per_seed(args)
     run_dirs = [args.resume] if resuming else common.new_run_dirs(args, seed_args)
-    steps_per_iter = args.num_envs * args.traj_len  # per seed
-    total_iters = math.ceil(args.total_env_steps / steps_per_iter)
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
-    host = dict(
-        iteration=0,
-        env_steps=0,
-        wall_time=0.0,
-        episodes=[0] * args.num_seeds,
-        rows=[[] for _ in seed_args],
-        eval_key=np.asarray(jax.random.fold_in(jax.random.PRNGKey(args.seed), 12345)).tolist(),
-    )
-    if resuming:  # the template is shapes only: no second replay on the device
-        state, saved = common.restore_checkpoint(run_dirs[0], jax.eval_shape(learner.init, keys), "sacx_mjx.py", step)
-        host.update(saved, episodes=[saved["episodes"]], rows=[saved["rows"]])
-        common.write_run_config(run_dirs[0], args)  # with the flags this resume changed, for the next one
-    else:  # committed to the device like a restored state, so that a resumed run hits the same compiled code
-        state = jax.device_put(learner.init(keys), jax.devices()[0])
+    # A resume's template is shapes only (no second replay on the device); a new state is committed to
+    # the device like a restored one, so that a resumed run hits the same compiled code.
+    state = jax.eval_shape(learner.init, keys) if resuming else jax.device_put(learner.init(keys), jax.devices()[0])
+    state, host = common.curve_state(args, state, "sacx_mjx.py", step, eval_salt=12345)
 
     with common.session(seed_args, run_dirs, "sacx_mjx.py", resuming, progress) as run:
         iteration_fn = run.compiled(learner.iteration, state, jnp.asarray(True), step=host["iteration"])
         for run_dir in run_dirs:
             print(f"run {run_dir}: intentions {spec.intentions}", file=sys.stderr)
-        print(
-            f"{args.num_seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, K={k} learner steps per seed and "
-            f"iteration, {total_iters} iterations",
-            file=sys.stderr,
-        )
-
-        def checkpoint(it):
-            run.checkpoint(
-                it,
-                (
-                    (
-                        seed_state(state, i, args.num_envs),
-                        dict(host, episodes=host["episodes"][i], rows=host["rows"][i]),
-                    )
-                    for i in range(len(run_dirs))
-                ),
-            )
-
+        steps, total, bar = common.env_step_progress(run, host, f"K={k} learner steps")
         start_iteration = host["iteration"]
-        bar = run.progress_bar(
-            total_iters * steps_per_iter * args.num_seeds,
-            host["iteration"] * steps_per_iter * args.num_seeds,
-            unit="step",
-        )
         learner_names = ("q/", "retrace", "rho/", "critic", "policy", "mpo/", "losses/")
         run.started = True
-        while host["iteration"] < total_iters and not run.stop_signal():
+        while host["iteration"] < total and not run.stop_signal():
             t0 = time.time()
             do_learn = learns(args, host["iteration"])
             state, metrics = iteration_fn(state, jnp.asarray(do_learn))
             metrics = jax.device_get(metrics)
             dt = time.time() - t0
-            run.iteration_s = dt
-            host["iteration"] += 1
-            host["env_steps"] += steps_per_iter
-            host["wall_time"] += dt
-            it, x = host["iteration"], host["env_steps"]
+            it, x = common.count_iteration(host, steps, dt)
             for i, w in enumerate(run.writers):
                 host["episodes"][i] += int(metrics["episodes"][i])
                 for name, value in metrics.items():
-                    if (not do_learn and name.startswith(learner_names)) or (
-                        name.startswith("train_return") and not metrics["episodes"][i]
-                    ):
+                    unlearned = not do_learn and name.startswith(learner_names)
+                    if unlearned or (name.startswith("train_return") and not metrics["episodes"][i]):
                         continue  # nothing learned / no episode finished in this iteration
                     w.add_scalar(f"train/{name}" if "/" not in name else name, float(value[i]), x)
-            updates = k * args.num_seeds if do_learn else 0.0
-            run.log_perf(x, dt, steps_per_iter * args.num_seeds, updates=updates)
-            bar.update(steps_per_iter * args.num_seeds)
-            bar.set_postfix(
-                sps=f"{steps_per_iter * args.num_seeds / dt:.0f}", ups=f"{updates / dt:.1f}", ep=host["episodes"][0]
-            )
-            if common.eval_due(x, steps_per_iter, args.eval_every, it, total_iters):
-                key, k_e = jax.random.split(jnp.asarray(host["eval_key"], jnp.uint32))
-                host["eval_key"] = np.asarray(key).tolist()
-                res = common.evaluate_policies(
-                    env, learner.eval_policy, state["mpo"]["policy"], k_e, args.eval_rollouts
+            if common.eval_due(x, steps, args.eval_every, it, total):
+                common.evaluate_seeds(
+                    run, host, env, learner.eval_policy, state["mpo"]["policy"], args.task, spec.intentions
                 )
-                common.log_learning_curves(
-                    run_dirs,
-                    run.writers,
-                    host["rows"],
-                    res,
-                    args.task,
-                    spec.intentions,
-                    x,
-                    host["episodes"],
-                    host["wall_time"],
-                )
-            if (run.checkpoint_due(it) or it == total_iters) and not run.stop_signal():
-                checkpoint(it)
-        if run.stop_signal() and (host["iteration"] != start_iteration or not resuming):
-            checkpoint(host["iteration"])
+            common.show_progress(run, bar, host, steps, dt, k * args.num_seeds if do_learn else 0.0)
+            if run.checkpoint_due(it) and it < total and not run.stop_signal():
+                run.checkpoint(it, common.seed_checkpoints(state, host, args.num_envs))
+        if host["iteration"] != start_iteration or not resuming:
+            run.checkpoint(host["iteration"], common.seed_checkpoints(state, host, args.num_envs))
     run.raise_if_stopped(host["iteration"])
     return run_dirs[0]
 

@@ -912,11 +912,13 @@ def validate_args(args: Args) -> None:
     )
     if args.batch_size > min(args.model_replay_size, args.policy_replay_size):
         raise ValueError(
-            f"--batch-size {args.batch_size} exceeds a replay size ({args.model_replay_size}, {args.policy_replay_size})"
+            f"--batch-size {args.batch_size} exceeds a replay size "
+            f"({args.model_replay_size}, {args.policy_replay_size})"
         )
     if args.num_envs > args.model_replay_size:
         raise ValueError(
-            f"--num-envs {args.num_envs} exceeds --model-replay-size {args.model_replay_size}: one collect must fit into D_M"
+            f"--num-envs {args.num_envs} exceeds --model-replay-size {args.model_replay_size}: "
+            "one collect must fit into D_M"
         )
     if args.episode_length is not None and args.episode_length <= 0:
         raise ValueError(f"--episode-length must be positive, got {args.episode_length}")
@@ -943,20 +945,13 @@ def validate_args(args: Args) -> None:
         common.require_wandb()
 
 
-def make_env(args: Args):
-    overrides = common.parse_env_config(args.env_config)
-    if args.episode_length is not None:
-        overrides["episode_length"] = args.episode_length
-    return envs.make(args.env, **overrides)
-
-
 # Fields of `Args` that do not change the compiled computation (logging, saving, run length).
 NOT_COMPUTATION = (*common.NOT_COMPUTATION, *RUN_LENGTH_FLAGS, *EVAL_FLAGS, "snapshot_every_episodes")
 
 
 @common.cached_per_computation(NOT_COMPUTATION)
 def _get_learner(args: Args):
-    env = make_env(args)
+    env = common.make_env(args)
     return env, make_learner(args, env)
 
 
@@ -979,7 +974,7 @@ def bounds_key(obs_bounds) -> tuple:
 
 
 def evaluate_run(run_dir: str, args: Args) -> dict:
-    """Evaluate a run's whole bank: writes timeline.csv/png, behaviour.csv, behaviour_map.png (and videos) into run_dir."""
+    """Evaluate a run's whole bank into run_dir: timeline.csv/png, behaviour.csv, behaviour_map.png, videos."""
     bank = common.load_bank(os.path.join(run_dir, "bank"))
     saved = common.config_args(Args, bank.config, os.path.join(run_dir, "bank"), "selmo_mjx.py")
     env, _ = get_learner(dataclasses.replace(saved, num_devices=0))  # the training run's env: its evaluator is reused
@@ -1005,11 +1000,10 @@ def train(args: Args, progress: bool = True) -> str:
     seeds run side by side, one run directory, bank and checkpoint each, until every seed has reached
     --total-episodes; each directory resumes as a one-seed run. SIGINT or SIGTERM stops the run after
     the iteration in flight, with a checkpoint, and raises common.Stopped."""
-    args, step, meta = common.begin(args, "selmo_mjx.py", RESUMABLE)
+    args, step, meta = common.start_run(args, "selmo_mjx.py", RESUMABLE, validate_args)
     resuming = step is not None
     if resuming:
         common.bank_check(os.path.join(args.resume, "bank"), meta["bank_count"])
-    validate_args(args)
     # The resolved device count goes into config.json: the replay shards fix it for resumes.
     args = dataclasses.replace(args, num_devices=parallel.num_devices(args.num_devices))
     env, learner = get_learner(args)  # unknown env / bad override -> ValueError from envs

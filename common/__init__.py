@@ -4,6 +4,7 @@
     logs        third-party warnings to a run's log file instead of the terminal
     cli         flags, a run's config.json, resume, and the one-line end of a command
     run         the plumbing of a training run: W&B, writers, progress, stop signals, checkpoint timing
+    cpu         what an iteration costs on a CPU, said before a run compiles
     parallel    data parallel over the devices of one host (selmo_mjx.py's replays and actors)
     checkpoint  THE checkpoint format (orbax, checksummed)
     bank        THE snapshot bank of a SelMo run
@@ -12,7 +13,7 @@
     plots       timelines, behaviour maps, learning curves; `python -m common` is their command line
     video       mp4s of snapshots
 
-Imports only run downward (io < logs < cli < run, checkpoint, bank < behaviour < plots < evaluate
+Imports only run downward (io < logs < cli < cpu, run, checkpoint, bank < behaviour < plots < evaluate
 < video), and `import common` loads no JAX: the scripts' `--help` and their flag and resume checks
 answer before it. The names below are those the scripts, tests and docs use, e.g.
 `common.load_bank(path)` and `common.export_bank(src, dst, stride=10)`.
@@ -28,6 +29,7 @@ from common.bank import (
     code_version,
     export_bank,
     load_bank,
+    load_policy_bank,
 )
 from common.behaviour import (
     MIN_PHASE_SNAPSHOTS,
@@ -46,10 +48,14 @@ from common.checkpoint import (
     CHECKPOINTS,
     CheckpointError,
     checkpoint_to_resume,
+    count_iteration,
+    curve_state,
     latest_checkpoint,
     no_checkpoint_message,
     restore_checkpoint,
     save_checkpoint,
+    seed_checkpoints,
+    seed_state,
 )
 from common.cli import (
     CONFIG_JSON,
@@ -63,6 +69,7 @@ from common.cli import (
     flag,
     flag_text,
     ignored_flags,
+    learning_starts_note,
     os_error_text,
     parse_args,
     read_run_config,
@@ -75,9 +82,11 @@ from common.cli import (
 from common.evaluate import (
     BANK_EVAL_FLAGS,
     BankEvalArgs,
+    bank_behaviour,
     episode_end,
     evaluate_bank,
     evaluate_policies,
+    evaluate_seeds,
     log_learning_curves,
     rollout,
     take_snapshot,
@@ -118,24 +127,25 @@ from common.plots import (
     smoothing_label,
     timeline_png_size,
 )
+from common.cpu import cpu_expectation, cpu_iteration_s, duration_text
 from common.run import (
     CHECKPOINT_EVERY_S,
     NOT_COMPUTATION,
     RUN_FLAGS,
     RunArgs,
-    begin,
     cached_per_computation,
     checkpoint_due,
     compiled,
-    cpu_expectation,
-    cpu_iteration_s,
-    duration_text,
+    env_step_progress,
     eval_due,
     flush_writer,
     keep_redrawing,
+    make_env,
     new_run_dirs,
     per_seed,
     session,
+    show_progress,
+    start_run,
     start_wandb,
     stop_notice,
     stop_on_signals,

@@ -311,3 +311,13 @@ def parse_env_config(items: Sequence[str]) -> dict:
         except ValueError:
             out[key] = value
     return out
+
+
+def learning_starts_note(args: Any) -> list[str]:
+    """The line for a --learning-starts that --replay-size caps (rhpo_mjx, sacx_mjx), or none."""
+    if args.learning_starts <= args.replay_size:
+        return []
+    return [
+        f"--learning-starts {args.learning_starts} exceeds --replay-size {args.replay_size}: the learner "
+        "starts once the replay is full"
+    ]

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 import time
 from typing import Any, Callable, Mapping, Optional, Sequence
 
@@ -32,6 +33,7 @@ from common.io import (
     LEARNING_CURVE_CSV,
     TIMELINE_CSV,
     TIMELINE_PNG,
+    read_behaviour_csv,
     write_behaviour_csv,
     write_learning_curve_csv,
     write_timeline_csv,
@@ -351,3 +353,48 @@ def evaluate_bank(
         f"phases at novelty > {novelty_threshold:g}), {BEHAVIOUR_MAP_PNG}"
     )
     return results
+
+
+def evaluate_seeds(
+    run: Any, host: dict, env, policy_fn: Callable, params: Any, task: str, tasks: Sequence[str]
+) -> float:
+    """One evaluation in a learning-curve run (rhpo_mjx, sacx_mjx) of every seed's policy (`params`
+    stacked, seed i at index i), --eval-rollouts episodes each from the next of host["eval_key"]:
+    the seeds' learning-curve rows and scalars (`log_learning_curves`). Returns the seeds' mean
+    `task` return."""
+    key, k_eval = jax.random.split(jnp.asarray(host["eval_key"], jnp.uint32))
+    host["eval_key"] = np.asarray(key).tolist()
+    res = evaluate_policies(env, policy_fn, params, k_eval, run.args.eval_rollouts)
+    log_learning_curves(
+        run.run_dirs,
+        run.writers,
+        host["rows"],
+        res,
+        task,
+        tasks,
+        host["env_steps"],
+        host["episodes"],
+        host["wall_time"],
+    )
+    return float(np.mean(res[f"{task}_mean"]))
+
+
+def bank_behaviour(path: str, bank: Bank, env, policy_fn: Callable) -> np.ndarray:
+    """(S, 2F) behaviour descriptors of the bank in folder `path`: those of the BEHAVIOUR_CSV that
+    selmo_mjx.py's evaluation wrote beside it, if it holds these snapshots; else evaluated here on
+    `env` (`evaluate_policies`, with the SelMo run's seed, rollouts and chunk), which says so in one line."""
+    csv_path = os.path.join(os.path.dirname(os.path.abspath(path)), BEHAVIOUR_CSV)
+    found = os.path.exists(csv_path)
+    if found:
+        table = read_behaviour_csv(csv_path)
+        if np.array_equal(table.episodes, bank.episodes):
+            return table.descriptors
+    cfg = bank.config or {}
+    rollouts = int(cfg.get("eval_rollouts", 20))
+    print(
+        f"{csv_path} {'holds other snapshots' if found else 'not found'}: evaluating {len(bank)} snapshots x "
+        f"{rollouts} rollouts for their behaviour (selmo_mjx.py --evaluate RUN writes it for reuse)",
+        file=sys.stderr,
+    )
+    key, chunk = jax.random.PRNGKey(int(cfg.get("seed", 1))), cfg.get("eval_snapshot_chunk") or None
+    return evaluate_policies(env, policy_fn, bank.params, key, rollouts, snapshot_chunk=chunk)["behaviour"]

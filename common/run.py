@@ -2,7 +2,7 @@
 script's loop body (its iteration, metrics, snapshots and evaluation cadence) stays in the script.
 
     class Args(RunArgs)                     the shared run, checkpoint and evaluation flags (flat)
-    args, step, meta = begin(args, script, RESUMABLE)   a resume's config and checkpoint, checked first
+    args, step, meta = start_run(args, script, RESUMABLE, validate)   every check before a build
     new_run_dirs(args, seed_args)           one run directory per seed, each with its config.json
     @cached_per_computation(NOT_COMPUTATION)   one build of a script's learner per config and process
     with session(seed_args, run_dirs, script, resuming) as run:
@@ -17,8 +17,7 @@ script's loop body (its iteration, metrics, snapshots and evaluation cadence) st
 writer per run directory, the stop signals (SIGINT or SIGTERM finish the iteration in flight and
 checkpoint), third-party warnings to the run's log file, and the progress bar with the thread
 that redraws it while an iteration runs for minutes. A checkpoint flushes the writers first, so
-that a kill after it leaves no hole in the curves. `cpu_expectation` says what a run will take
-on a CPU before it compiles.
+that a kill after it leaves no hole in the curves.
 """
 
 from __future__ import annotations
@@ -27,13 +26,15 @@ import contextlib
 import dataclasses
 import functools
 import json
+import math
 import os
 import sys
 import time
 from typing import Any, Callable, Iterable, Optional, Sequence
 
 from common.checkpoint import checkpoint_to_resume, save_checkpoint
-from common.cli import Stopped, check_run_root, resumed_args, write_run_config
+from common.cli import Stopped, check_run_root, parse_env_config, resumed_args, write_run_config
+from common.cpu import duration_text
 from common.logs import THIRD_PARTY_LOG, quiet_third_party
 
 CHECKPOINT_EVERY_S = 600.0
@@ -71,17 +72,6 @@ RUN_FLAGS = ("checkpoint_every", "checkpoint_every_s", "track", "wandb_project_n
 """The shared flags a resume may change (with each script's run length)."""
 NOT_COMPUTATION = ("exp_name", "seed", "run_root", "resume", *RUN_FLAGS)
 """The shared flags that change nothing a compiled function computes."""
-
-
-def begin(args: Any, script: str, resumable: Sequence[str]) -> tuple[Any, Optional[int], Optional[dict]]:
-    """(args, step, meta) after every check a run's start can fail before anything is built (seconds,
-    not a compile): for --resume, the run's config with the `resumable` flags given, and the step
-    and meta of the checkpoint it continues from; for a new run, a usable --run-root (None, None)."""
-    if args.resume is None:
-        check_run_root(args.run_root)
-        return args, None, None
-    args = resumed_args(args, script, resumable)
-    return (args, *checkpoint_to_resume(args.resume, script))
 
 
 def per_seed(args: Any) -> list:
@@ -378,45 +368,55 @@ def stop_on_signals(notice: Callable[[str], str]) -> tuple[Callable[[], int], Ca
     return (lambda: received[0] if received else 0), undo
 
 
-# What an iteration costs on a 2-core CPU (jaxlib 0.10.2); measured: BENCHMARKS.md, On a CPU. An
-# update of 64 trajectories x 50 steps costs a fixed part per robot plus a part that grows with the
-# capacity of the replay it samples (the default 50,000 costs three times the quick look's 4,096).
-CPU_ENV_STEPS_PER_S = {"op3": 400.0, "jaco": 670.0}
-CPU_UPDATE_S = {"op3": 0.223, "jaco": 0.313}
-CPU_UPDATE_S_PER_SLOT = 0.114e-4  # per replay slot of one trajectory
-CPU_MEASURED_CORES = 2
+def start_run(
+    args: Any, script: str, resumable: Sequence[str], validate: Callable, ignored: Callable = lambda args: []
+) -> tuple[Any, Optional[int], Optional[dict]]:
+    """(args, step, meta) of a run or resume once every check it can fail has passed, before anything
+    is built (seconds, not a compile): a resume's config (`resumed_args`, with the `resumable` flags
+    given) and the step and meta of its checkpoint, else a usable --run-root (None, None); then
+    `validate(args)`. A new run first names on stderr the flags that it ignores (`ignored(args)`)."""
+    step = meta = None
+    if args.resume is not None:
+        args = resumed_args(args, script, resumable)
+        step, meta = checkpoint_to_resume(args.resume, script)
+    else:
+        check_run_root(args.run_root)
+    validate(args)
+    if step is None:
+        for line in ignored(args):
+            print(f"{script}: {line}", file=sys.stderr)
+    return args, step, meta
 
 
-def cpu_iteration_s(
-    env_name: str, num_envs: int, traj_len: int, batch_size: int, updates: Sequence[tuple[int, int]]
-) -> float:
-    """Seconds per iteration on 2 CPU cores: env steps at the env's rate, plus each (count, replay
-    capacity) of `updates` at its update cost, the fixed part scaled by B x T."""
-    env_s = num_envs * traj_len / CPU_ENV_STEPS_PER_S.get(env_name, CPU_ENV_STEPS_PER_S["op3"])
-    fixed = CPU_UPDATE_S.get(env_name, CPU_UPDATE_S["op3"]) * (batch_size / 64)
-    return env_s + sum(n * (fixed + CPU_UPDATE_S_PER_SLOT * capacity) * (traj_len / 50) for n, capacity in updates)
+def env_step_progress(run: Run, host: dict, learner_steps: str) -> tuple[int, int, Any]:
+    """(env steps per seed and iteration, iterations, progress bar of all seeds' env steps) of a run
+    (rhpo_mjx, sacx_mjx) of --num-envs x --traj-len steps an iteration up to --total-env-steps, after
+    the line on stderr that says so (`learner_steps`: how many an iteration runs)."""
+    args, seeds = run.args, len(run.run_dirs)
+    steps = args.num_envs * args.traj_len
+    total = math.ceil(args.total_env_steps / steps)
+    size = f"{seeds} seed(s) x {args.num_envs} envs x T={args.traj_len}, {learner_steps} per seed and iteration"
+    print(f"{size}, {total} iterations", file=sys.stderr)
+    done = min(host["iteration"], total) * steps * seeds
+    return steps, total, run.progress_bar(total * steps * seeds, done, unit="step", unit_scale=True)
 
 
-def duration_text(s: float) -> str:
-    s = round(s)
-    if s < 90:
-        return f"{s:.0f} s"
-    if s < 5400:
-        return f"{s // 60:.0f} min {s % 60:.0f} s"
-    return f"{s / 3600:.1f} h" if s < 172800 else f"{s / 86400:.1f} days"
+def show_progress(run: Run, bar: Any, host: dict, steps: int, seconds: float, updates: float, **postfix: str) -> None:
+    """The perf scalars (`Run.log_perf`) and the progress bar of the iteration just counted: `steps`
+    env steps per seed in `seconds` (also what a stop signal's notice says an iteration takes),
+    `updates` learner updates of all seeds."""
+    run.iteration_s, steps = seconds, steps * len(run.run_dirs)
+    run.log_perf(host["env_steps"], seconds, steps, updates=updates)
+    bar.update(steps)
+    bar.set_postfix(sps=f"{steps / seconds:.0f}", ups=f"{updates / seconds:.1f}", ep=host["episodes"][0], **postfix)
 
 
-def cpu_expectation(
-    command: str, iterations: int, quick_flags: dict, warning: str, iteration_s: float, quick_iteration_s: float
-) -> str:
-    """Two lines for a run about to compile on a CPU: an iteration's time (`iteration_s`) and the
-    run's (`iterations` of them, once episodes are full length), then `python COMMAND QUICK_FLAGS`,
-    a run small enough to watch. `warning` is appended to the first line."""
-    flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in quick_flags.items())
-    return (
-        f"CPU ({os.cpu_count()} cores): an iteration of this size takes about {duration_text(iteration_s)} on "
-        f"{CPU_MEASURED_CORES} cores (measured at the default and the quick-look size, scaled), the episode count moves when one "
-        f"ends, and this run needs up to {iterations} iterations ({duration_text(iterations * iteration_s)}) once "
-        f"episodes are full length{warning}.\n"
-        f"For a quick look on a CPU: python {command} {flags} (about {duration_text(quick_iteration_s)} per iteration)"
-    )
+def make_env(args: Any):
+    """The env of --env (`envs.make`), with --episode-length where it is set (None or 0: the env's own)
+    and the overrides of --env-config where the script has it (`parse_env_config`)."""
+    import envs
+
+    overrides = parse_env_config(getattr(args, "env_config", ()))
+    if args.episode_length:
+        overrides["episode_length"] = args.episode_length
+    return envs.make(args.env, **overrides)
