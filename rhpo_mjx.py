@@ -20,9 +20,6 @@ on the categorical (`rhpo_policy_loss`). The MPO, Retrace and Gaussian pieces co
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
-import os
 import sys
 import time
 from typing import Any, Literal, NamedTuple, Optional, Sequence
@@ -35,8 +32,6 @@ import common
 class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the three scripts share, then RHPO's
     exp_name: Optional[str] = None
     """Name of the experiment, part of the run directory; None = f"rhpo_{phase}"."""
-    resume: Optional[str] = None
-    """Run directory to continue exactly, with its own config; of the flags given, only --total-env-steps, --checkpoint-every(-s), --track and --wandb-* change it."""
     checkpoint_every: int = 25
     """Iterations between full-state checkpoints (0: only at the end)."""
     num_seeds: int = 1
@@ -183,6 +178,13 @@ def normalize_obs(obs: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
 _small_init = nn.initializers.variance_scaling(1e-4, "fan_in", "truncated_normal")
 
 
+def elu_torso(x, hidden: Sequence[int]):
+    """Dense layers `hidden_i` of widths `hidden`, each followed by elu (inside a compact module)."""
+    for i, h in enumerate(hidden):
+        x = nn.elu(nn.Dense(h, name=f"hidden_{i}")(x))
+    return x
+
+
 class Policy(nn.Module):
     """SelMo's Gaussian policy: [256, elu, 256, elu, 128, elu] torso, mean and softplus-stddev heads.
     The trainable component, and the network of every frozen snapshot (same layer names)."""
@@ -194,9 +196,7 @@ class Policy(nn.Module):
 
     @nn.compact
     def __call__(self, obs):
-        x = obs
-        for i, h in enumerate(self.hidden):
-            x = nn.elu(nn.Dense(h, name=f"hidden_{i}")(x))
+        x = elu_torso(obs, self.hidden)
         mean = nn.Dense(self.action_size, kernel_init=_small_init, name="mean")(x)
         raw = nn.Dense(self.action_size, kernel_init=_small_init, name="stddev")(x)
         std = jax.nn.softplus(raw) * (self.init_scale / jax.nn.softplus(0.0)) + self.min_scale
@@ -220,9 +220,7 @@ class HighLevel(nn.Module):
 
     @nn.compact
     def __call__(self, obs_n):
-        x = obs_n
-        for i, h in enumerate(self.hidden):
-            x = nn.elu(nn.Dense(h, name=f"hidden_{i}")(x))
+        x = elu_torso(obs_n, self.hidden)
         return nn.Dense(self.num_components, kernel_init=_small_init, name="logits")(x)
 
 
@@ -233,9 +231,7 @@ class Critic(nn.Module):
 
     @nn.compact
     def __call__(self, obs_n, action):
-        x = jnp.tanh(jnp.concatenate([obs_n, jnp.clip(action, -1.0, 1.0)], axis=-1))
-        for i, h in enumerate(self.hidden):
-            x = nn.elu(nn.Dense(h, name=f"hidden_{i}")(x))
+        x = elu_torso(jnp.tanh(jnp.concatenate([obs_n, jnp.clip(action, -1.0, 1.0)], axis=-1)), self.hidden)
         return nn.Dense(1, kernel_init=nn.initializers.truncated_normal(0.01), name="q")(x)[..., 0]
 
 
@@ -552,6 +548,12 @@ def learner_steps(args: Args) -> int:
     return max(1, round(args.num_envs * args.samples_per_insert / args.batch_size))
 
 
+def optimizer_step(tx, grads, opt_state, params):
+    """(params, opt_state) after one step of the optax transformation `tx`."""
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+
 def make_optimizers(args: Args):
     """(policy, critic, dual) optimisers: Adam after global-norm clipping, as in selmo_mjx."""
     clip = optax.clip_by_global_norm(args.grad_norm_clip)
@@ -634,18 +636,15 @@ def make_learner_step(args: Args, spec: Spec, nets: Nets):
             batch = {k: v[idx] for k, v in ts.replay.data.items()}
             replay = ts.replay._replace(count=ts.replay.count.at[idx].add(1))
             (g_pi, g_q, g_dual), stats = grad_fn(ts.params, ts.critic_params, ts.duals, ts, batch, k_loss)
-            up, policy_opt = policy_tx.update(g_pi, ts.policy_opt, ts.params)
-            params = optax.apply_updates(ts.params, up)
-            up, critic_opt = critic_tx.update(g_q, ts.critic_opt, ts.critic_params)
-            critic_params = optax.apply_updates(ts.critic_params, up)
-            up, dual_opt = dual_tx.update(g_dual, ts.dual_opt, ts.duals)
-            duals = clip_duals(optax.apply_updates(ts.duals, up))
+            params, policy_opt = optimizer_step(policy_tx, g_pi, ts.policy_opt, ts.params)
+            critic_params, critic_opt = optimizer_step(critic_tx, g_q, ts.critic_opt, ts.critic_params)
+            duals, dual_opt = optimizer_step(dual_tx, g_dual, ts.dual_opt, ts.duals)
             steps = ts.learner_steps + 1
             copy = lambda new, old: optax.periodic_update(new, old, steps, args.target_update_period)  # noqa: E731
             return ts._replace(
                 params=params,
                 critic_params=critic_params,
-                duals=duals,
+                duals=clip_duals(duals),
                 policy_opt=policy_opt,
                 critic_opt=critic_opt,
                 dual_opt=dual_opt,
@@ -908,46 +907,6 @@ def make_spec(args: Args, env, skills: Skills) -> Spec:
     )
 
 
-def _tree_digest(tree) -> str:
-    h = hashlib.sha256()
-    for x in jax.tree.leaves(tree):
-        h.update(np.ascontiguousarray(np.asarray(x)).tobytes())
-    return h.hexdigest()[:16]
-
-
-SKILLS_JSON = "skills.json"
-"""The skills a run was started with (bank, phase, positions, episodes, digest), in its run directory."""
-
-
-def write_skills(run_dir: str, skills: Skills, args: Args) -> None:
-    """`run_dir`/SKILLS_JSON: the bank, phase, interval, bank positions, episodes and digest of `skills`."""
-    record = dict(
-        bank=skills.bank_path and os.path.abspath(skills.bank_path),
-        phase=args.phase,
-        interval=phase_interval(args),
-        indices=list(skills.indices),
-        episodes=list(skills.episodes),
-        digest=_tree_digest(skills.params),
-    )
-    common.atomic_write_text(os.path.join(run_dir, SKILLS_JSON), json.dumps(record, indent=2))
-
-
-def check_skills(run_dir: str, skills: Skills) -> None:
-    """Refuses (one line) to resume `run_dir` with skills other than those its SKILLS_JSON records,
-    before anything is built: the bank changed or moved since the run started."""
-    path = os.path.join(run_dir, SKILLS_JSON)
-    try:
-        with open(path) as f:
-            digest = json.load(f)["digest"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"{path} is damaged ({type(e).__name__}: {e}); restore it from a copy") from None
-    if digest != _tree_digest(skills.params):
-        raise ValueError(
-            f"the bank's snapshots {list(skills.indices)} differ from the skills {run_dir} was trained "
-            f"with ({SKILLS_JSON}; bank changed or moved?)"
-        )
-
-
 def stack_skills(skills: Sequence[Skills]):
     """The seeds' frozen snapshot params stacked [S, K, ...] (None without skills)."""
     if skills[0].params is None:
@@ -983,13 +942,21 @@ def train(args: Args, progress: bool = True) -> str:
         skills = [load_skills(args, env.observation_size, env.action_size)] * args.num_seeds
     else:
         skills = [load_skills(a, env.observation_size, env.action_size) for a in seed_args]
-    if resuming:
-        check_skills(args.resume, skills[0])
+    if resuming:  # the bank changed or moved since the run started?
+        common.check_skills_record(args.resume, skills[0].params, skills[0].indices)
     env, learner = get_learner(args, make_spec(args, env, skills[0]))
     run_dirs = [args.resume] if resuming else common.new_run_dirs(args, seed_args)
     if not resuming:
         for run_dir, sk in zip(run_dirs, skills):
-            write_skills(run_dir, sk, args)
+            common.write_skills_record(
+                run_dir,
+                sk.params,
+                sk.bank_path,
+                sk.indices,
+                sk.episodes,
+                phase=args.phase,
+                interval=phase_interval(args),
+            )
     keys = jnp.stack([jax.random.PRNGKey(a.seed) for a in seed_args])
     ts, host = common.curve_state(args, learner.init(keys, stack_skills(skills)), "rhpo_mjx.py", step, eval_salt=7)
 

@@ -33,8 +33,6 @@ import common
 class Args(common.RunArgs):  # the run, checkpoint and evaluation flags the three scripts share, then SAC-X's
     exp_name: str = "sacx"
     """Name of the experiment, part of the run directory."""
-    resume: Optional[str] = None
-    """Run directory to continue exactly, with its own config; of the flags given, only --total-env-steps, --checkpoint-every(-s), --track and --wandb-* change it."""
     checkpoint_every: int = 100
     """Iterations between checkpoints (full state incl. replay; 0: only at the end)."""
     num_seeds: int = 1
@@ -455,6 +453,12 @@ def schedule_observe(sched, slot, main_reward, done, args: Args):
 
 
 # ==== Learner and the jitted iteration ====
+def optimizer_step(tx, grads, opt_state, params):
+    """(params, opt_state) after one step of the optax transformation `tx`."""
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+
 def make_optimizers(args: Args):
     """(policy, critic, dual) optimisers: Adam after global-norm clipping, as in selmo_mjx."""
     clip = optax.clip_by_global_norm(args.grad_norm_clip)
@@ -567,12 +571,10 @@ def make_learner_update(args: Args, spec: Spec, normalise):
     def update(mpo, batch, key):
         params = {"policy": mpo["policy"], "critic": mpo["critic"], "duals": mpo["duals"]}
         grads, metrics = jax.grad(loss_fn, has_aux=True)(params, mpo, batch, key)
-        upd, opt_policy = policy_opt.update(grads["policy"], mpo["opt_policy"])
-        policy_params = optax.apply_updates(mpo["policy"], upd)
-        upd, opt_critic = critic_opt.update(grads["critic"], mpo["opt_critic"])
-        critic_params = optax.apply_updates(mpo["critic"], upd)
-        upd, opt_duals = dual_opt.update(grads["duals"], mpo["opt_duals"])
-        duals = clip_duals(optax.apply_updates(mpo["duals"], upd))  # acme's floor of -18
+        policy_params, opt_policy = optimizer_step(policy_opt, grads["policy"], mpo["opt_policy"], mpo["policy"])
+        critic_params, opt_critic = optimizer_step(critic_opt, grads["critic"], mpo["opt_critic"], mpo["critic"])
+        duals, opt_duals = optimizer_step(dual_opt, grads["duals"], mpo["opt_duals"], mpo["duals"])
+        duals = clip_duals(duals)  # acme's floor of -18
         steps = mpo["steps"] + 1
         copy = lambda new, old: optax.periodic_update(new, old, steps, args.target_update_period)  # noqa: E731
         new = {

@@ -22,14 +22,18 @@ answer before it. The names below are those the scripts, tests and docs use, e.g
 from common.bank import (
     Bank,
     BankError,
+    SKILLS_JSON,
     bank_append,
     bank_check,
     bank_create,
     bank_truncate,
+    check_skills_record,
     code_version,
     export_bank,
     load_bank,
     load_policy_bank,
+    tree_digest,
+    write_skills_record,
 )
 from common.behaviour import (
     MIN_PHASE_SNAPSHOTS,

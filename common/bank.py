@@ -26,7 +26,7 @@ from typing import Any, NamedTuple, Sequence
 import numpy as np
 
 from common._lazy import jax
-from common.io import atomic_write_bytes
+from common.io import atomic_write_bytes, atomic_write_text
 
 
 BANK_FORMAT = "selmo-mjx-snapshot-bank"
@@ -345,3 +345,41 @@ def load_policy_bank(path: str, env: str, obs_size: int, act_size: int) -> tuple
             f"env {env!r} has obs {obs_size} / actions {act_size}"
         )
     return path, bank
+
+
+SKILLS_JSON = "skills.json"
+"""The snapshots a run of frozen skills started with (bank, positions, episodes, digest), in its run directory."""
+
+
+def tree_digest(tree: Any) -> str:
+    """sha256 (16 hex digits) of the bytes of a pytree's leaves."""
+    h = hashlib.sha256()
+    for x in jax.tree.leaves(tree):
+        h.update(np.ascontiguousarray(np.asarray(x)).tobytes())
+    return h.hexdigest()[:16]
+
+
+def write_skills_record(
+    run_dir: str, params: Any, bank_path: str | None, indices: Sequence[int], episodes: Sequence[int], **more: Any
+) -> None:
+    """`run_dir`/SKILLS_JSON: the bank, `more` (e.g. the phase), the bank positions and episodes of
+    the stacked snapshot `params`, and their digest."""
+    record = dict(bank=bank_path and os.path.abspath(bank_path), **more, indices=list(indices))
+    record.update(episodes=list(episodes), digest=tree_digest(params))
+    atomic_write_text(os.path.join(run_dir, SKILLS_JSON), json.dumps(record, indent=2))
+
+
+def check_skills_record(run_dir: str, params: Any, indices: Sequence[int]) -> None:
+    """Refuses (one line) to resume `run_dir` with snapshots other than those its SKILLS_JSON
+    records, before anything is built."""
+    path = os.path.join(run_dir, SKILLS_JSON)
+    try:
+        with open(path) as f:
+            digest = json.load(f)["digest"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path} is damaged ({type(e).__name__}: {e}); restore it from a copy") from None
+    if digest != tree_digest(params):
+        raise ValueError(
+            f"the bank's snapshots {list(indices)} differ from the skills {run_dir} was trained "
+            f"with ({SKILLS_JSON}; bank changed or moved?)"
+        )
