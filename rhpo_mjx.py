@@ -739,23 +739,13 @@ def make_learner(args: Args, env, spec: Spec) -> Learner:
             trunc = per_seed(nxt.info["truncation"].astype(jnp.float32))
             reward = per_seed(nxt.metrics[args.task].astype(jnp.float32))
             ep_ret = ep_ret + reward
-            finished = dict(
-                episodes=finished["episodes"] + jnp.sum(done, axis=1),
-                returns=finished["returns"] + jnp.sum(ep_ret * done, axis=1),
-            )
-            tr = dict(
-                obs=obs,
-                action=action,
-                logp=logp,
-                next_obs=per_seed(nxt.info["obs_before_reset"]),
-                reward=reward,
-                terminal=done * (1.0 - trunc),
-                done=done,
-                component=comp.astype(jnp.int32),
-            )
+            finished = jax.tree.map(jnp.add, finished, (jnp.sum(done, axis=1), jnp.sum(ep_ret * done, axis=1)))
+            next_obs, terminal = per_seed(nxt.info["obs_before_reset"]), done * (1.0 - trunc)
+            tr = dict(obs=obs, action=action, logp=logp, next_obs=next_obs, reward=reward, terminal=terminal, done=done)
+            tr["component"] = comp.astype(jnp.int32)
             return (nxt, ep_ret * (1.0 - done), finished), tr
 
-        finished0 = dict(episodes=jnp.zeros((S,)), returns=jnp.zeros((S,)))
+        finished0 = (jnp.zeros((S,)), jnp.zeros((S,)))  # episodes ended, their task returns
         (env_state, ep_ret, finished), traj = jax.lax.scan(step, (ts.env_state, ts.ep_return, finished0), step_keys)
         traj = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 2), traj)  # [T, S, N, ...] -> [S, N, T, ...]
         return ts._replace(env_state=env_state, ep_return=ep_ret, key=key), traj, finished
@@ -767,11 +757,12 @@ def make_learner(args: Args, env, spec: Spec) -> Learner:
         ts, (ok, stats) = jax.lax.scan(learner_step, ts, jax.random.split(k_learn, K))
         n = jnp.maximum(jnp.sum(ok), 1)
         metrics = {k: jnp.sum(jnp.where(ok, v, 0.0)) / n for k, v in stats.items()}  # over the steps that ran
+        episodes, returns = finished
         metrics.update(
             {
                 "perf/learner_updates": jnp.sum(ok),
-                "charts/episodes_this_iter": finished["episodes"],
-                "charts/train_return": finished["returns"] / jnp.maximum(finished["episodes"], 1.0),
+                "charts/episodes_this_iter": episodes,
+                "charts/train_return": returns / jnp.maximum(episodes, 1.0),
                 "charts/step_reward": jnp.mean(traj["reward"]),
                 "replay/size": ts.replay.size,
                 "replay/eligible": jnp.sum(replay_eligible(ts.replay, args.max_samples_per_traj)),
@@ -890,21 +881,11 @@ def validate_args(args: Args) -> None:
 
 
 def make_spec(args: Args, env, skills: Skills) -> Spec:
-    low, high = env.observation_bounds
+    floats = lambda x: tuple(np.asarray(x, np.float64).tolist())  # noqa: E731  (hashable, for the cache key)
     shapes = tuple(tuple(np.shape(x)[1:]) for x in jax.tree.leaves(skills.params))  # () without skills
-    return Spec(
-        int(env.observation_size),
-        int(env.action_size),
-        tuple(np.asarray(low, np.float64).tolist()),
-        tuple(np.asarray(high, np.float64).tolist()),
-        skills.num,
-        tuple(np.asarray(skills.obs_low, np.float64).tolist()),
-        tuple(np.asarray(skills.obs_high, np.float64).tolist()),
-        skills.init_scale,
-        skills.min_scale,
-        shapes,
-        int(env.episode_length),
-    )
+    env_part = (int(env.observation_size), int(env.action_size), *map(floats, env.observation_bounds))
+    skill_part = (skills.num, floats(skills.obs_low), floats(skills.obs_high), skills.init_scale, skills.min_scale)
+    return Spec(*env_part, *skill_part, shapes, int(env.episode_length))
 
 
 def stack_skills(skills: Sequence[Skills]):
