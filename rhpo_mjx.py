@@ -960,11 +960,9 @@ def train(args: Args, progress: bool = True) -> str:
             metrics = jax.device_get(metrics)  # the one host round trip of an iteration
             dt = time.time() - t_start
             it, x = common.count_iteration(host, steps, dt)
-            for i, w in enumerate(run.writers):
+            for i in range(len(run.writers)):
                 host["episodes"][i] += int(round(float(metrics["charts/episodes_this_iter"][i])))
-                for k, v in metrics.items():
-                    w.add_scalar(k, float(v[i]), x)
-                w.add_scalar("charts/episodes", host["episodes"][i], x)
+                run.add_scalars(i, {**{k: v[i] for k, v in metrics.items()}, "charts/episodes": host["episodes"][i]}, x)
             if common.eval_due(x, steps, args.eval_every, it, total):
                 policies = {"params": ts.params, "frozen": ts.frozen}
                 last_return = common.evaluate_seeds(
