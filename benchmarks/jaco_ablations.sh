@@ -6,8 +6,12 @@
 #   bash benchmarks/jaco_ablations.sh wait SECONDS      print their status every minute until all end
 #   bash benchmarks/jaco_ablations.sh status            one line per run (benchmarks/ablation_summary.py)
 #   bash benchmarks/jaco_ablations.sh pack DIR          scalars, timelines, configs and logs into DIR/ablations.tgz
+#   bash benchmarks/jaco_ablations.sh export CONFIG STRIDE DIR  every STRIDE-th snapshot of CONFIG's bank
+#                                                      (common.export_bank) as DIR/CONFIG_bank.tgz
 #   bash benchmarks/jaco_ablations.sh gpu SECONDS CONFIG...  one device call: install .whl if present,
 #                                                      start CONFIGs unless running, wait, pack into $OUT
+#
+# A CONFIG may carry its own episode count, CONFIG:EPISODES (e.g. literal:12000), over EPISODES.
 #
 # CONFIGs, each one change against the current defaults or the earlier ones (episodes in brackets):
 #   A         the literal world model (s' = f(s, a), the paper's Eq. 1), touch left out of the reward [35K]
@@ -55,11 +59,12 @@ flags_for() {
 }
 
 episodes_for() {
-  if [ -n "$EPISODES" ]; then echo "$EPISODES"; elif [ "$1" = B ]; then echo 20000; else echo 35000; fi
+  if [ "$1" != "${1#*:}" ]; then echo "${1#*:}"; elif [ -n "$EPISODES" ]; then echo "$EPISODES";
+  elif [ "$1" = B ]; then echo 20000; else echo 35000; fi
 }
 
 usage() {
-  echo "usage: bash benchmarks/jaco_ablations.sh start CONFIG... | wait SECONDS | status | pack DIR | gpu SECONDS CONFIG..." >&2
+  echo "usage: bash benchmarks/jaco_ablations.sh start CONFIG... | wait SECONDS | status | pack DIR | export CONFIG STRIDE DIR | gpu SECONDS CONFIG..." >&2
   exit 2
 }
 
@@ -83,12 +88,13 @@ running() {
 }
 
 start() {
-  local c flags cmd
-  for c in "$@"; do flags_for "$c" > /dev/null || exit 2; done
+  local spec c flags cmd
+  for c in "$@"; do flags_for "${c%%:*}" > /dev/null || exit 2; done
   mkdir -p "$ROOT"
-  for c in "$@"; do
+  for spec in "$@"; do
+    c=${spec%%:*}
     flags=$(flags_for "$c")
-    cmd="$PYTHON selmo_mjx.py --env jaco --exp-name abl_$c --run-root $ROOT --total-episodes $(episodes_for "$c") \
+    cmd="$PYTHON selmo_mjx.py --env jaco --exp-name abl_$c --run-root $ROOT --total-episodes $(episodes_for "$spec") \
 --stop-after-s $STOP_S --checkpoint-every 0 --checkpoint-every-s 0 --eval-every-snapshots $EVAL_EVERY $flags $EXTRA_ARGS"
     echo "$c: $cmd" | tee "$ROOT/$c.cmd"
     # setsid: the run outlives the shell that started it; memory on demand for processes sharing the card.
@@ -117,11 +123,25 @@ pack() {
   ls -la "$1/ablations.tgz"
 }
 
+export_bank() {
+  local src
+  src=$(ls -d "$ROOT"/jaco__abl_"$1"__*/bank 2>/dev/null | tail -1)
+  [ -n "$src" ] || { echo "jaco_ablations.sh export: no bank of config '$1' under $ROOT" >&2; exit 2; }
+  mkdir -p "$3"
+  rm -rf "$ROOT/export_$1"
+  [ ! -d /tmp/site ] || export PYTHONPATH=$PWD:/tmp/site
+  $PYTHON -c "import sys, common; b = common.export_bank(sys.argv[1], sys.argv[2], stride=int(sys.argv[3])); \
+print(len(b), 'snapshots, episodes', b.episodes.min(), '-', b.episodes.max())" "$src" "$ROOT/export_$1" "$2"
+  tar -czf "$3/$1_bank.tgz" -C "$ROOT" "export_$1"
+  ls -la "$3/$1_bank.tgz"
+}
+
 case ${1:-} in
   start) shift; [ $# -gt 0 ] || usage; start "$@" ;;
   wait) [ $# -eq 2 ] || usage; wait_runs "$2" ;;
   status) status ;;
   pack) [ $# -eq 2 ] || usage; pack "$2" ;;
+  export) [ $# -eq 4 ] || usage; export_bank "$2" "$3" "$4" ;;
   gpu)
     [ $# -ge 3 ] || usage
     [ -n "${OUT:-}" ] || { echo "jaco_ablations.sh gpu: \$OUT is unset; run it through the device tool" >&2; exit 2; }
