@@ -1,0 +1,1 @@
+A: python3 selmo_mjx.py --env jaco --exp-name abl_A --run-root runs/ablations --total-episodes 35000 --stop-after-s 0 --checkpoint-every 0 --checkpoint-every-s 0 --eval-every-snapshots 25 --no-predict-delta --reward-exclude fingertip_sensors 

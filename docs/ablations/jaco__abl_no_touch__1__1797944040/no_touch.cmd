@@ -1,0 +1,1 @@
+no_touch: python3 selmo_mjx.py --env jaco --exp-name abl_no_touch --run-root runs/ablations --total-episodes 12000 --stop-after-s 0 --checkpoint-every 0 --checkpoint-every-s 0 --eval-every-snapshots 25 --reward-exclude fingertip_sensors 
