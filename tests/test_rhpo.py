@@ -227,6 +227,25 @@ def test_load_skills_from_bank_and_run_dir(bank):
         rh.load_skills(args, OBS, ACT + 1)
 
 
+def test_the_committed_jaco_bank_gives_five_skills_per_phase():
+    # docs/jaco_bank is Fig 5's input (RESULTS.md, section 2): every phase must find its 5 skills,
+    # and each skill must give finite, distinct actions on JACO observations.
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "jaco_bank")
+    obs = np.random.default_rng(0).uniform(-1, 1, (4, OBS)).astype(np.float32)
+    for phase in ("early", "mid", "late"):
+        skills = rh.load_skills(rh.Args(bank=root, phase=phase), OBS, ACT)
+        lo, hi = getattr(rh.Args(), phase)
+        assert skills.num == 5 and all(lo <= e <= hi for e in skills.episodes), (phase, skills.episodes)
+        bounds = (jnp.asarray(skills.obs_low), jnp.asarray(skills.obs_high))
+        means = []
+        for k in range(skills.num):
+            params = jax.tree.map(lambda x: x[k], skills.params)
+            mean, std = rh.snapshot_apply(params, obs, bounds, skills.init_scale, skills.min_scale)
+            assert mean.shape == (4, ACT) and np.all(np.isfinite(mean)) and np.all(std > 0)
+            means.append(np.asarray(mean))
+        assert min(np.abs(a - b).max() for i, a in enumerate(means) for b in means[i + 1 :]) > 1e-3
+
+
 def _planted_behaviours(labels, seed=0):
     """Behaviour descriptors of snapshots in planted clusters, one per label (0: the initial policy's)."""
     centres = 3.0 * np.eye(6)[: max(labels) + 1]
