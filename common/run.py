@@ -164,6 +164,7 @@ class Run:
         self.compile_s = 0.0
         self.stop_signal: Callable[[], int] = lambda: 0  # the signal that asked the run to stop, or 0
         self._last_checkpoint = time.time()
+        self._checkpointed: int | None = None  # the step last written: a stop right after it writes none
 
     def compiled(self, jitted: Any, *example: Any, step: int, what: str = "") -> Callable:
         """`compiled(jitted, *example)`, its seconds logged as perf/compile_s at `step`; with
@@ -214,11 +215,15 @@ class Run:
 
     def checkpoint(self, step: int, states_and_metas: Iterable[tuple[Any, dict]]) -> None:
         """Checkpoint `step` of each run directory (its (state, meta), in order; a generator keeps one
-        seed's state at a time), its writer flushed first: the curves reach as far as the checkpoint."""
+        seed's state at a time), its writer flushed first: the curves reach as far as the checkpoint.
+        A step already written is skipped: a signal during a periodic checkpoint ends the loop at
+        that same step, and orbax refuses to write a step twice."""
+        if step == self._checkpointed:
+            return
         for i, (state, meta) in enumerate(states_and_metas):
             self.writers[i] = flush_writer(self.writers[i])
             save_checkpoint(self.run_dirs[i], step, state, meta)
-        self._last_checkpoint = time.time()
+        self._last_checkpoint, self._checkpointed = time.time(), step
 
     def raise_if_stopped(self, iteration: int) -> None:
         """`Stopped` (one line, exit status 128 + signal) if a signal stopped the run."""

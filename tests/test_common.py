@@ -645,6 +645,19 @@ def test_a_full_disk_refuses_the_checkpoint_before_orbax_writes(tmp_path, monkey
     assert os.listdir(tmp_path / "run") == []
 
 
+def test_a_checkpoint_of_a_step_already_written_is_skipped(tmp_path):
+    # A stop signal during a periodic checkpoint ends the loop at that step, whose end-of-run
+    # checkpoint orbax would refuse ("Checkpoint for step 25 already exists").
+    run_dir, args = str(tmp_path / "run"), common.RunArgs()
+    with common.session([args], [run_dir], "x_mjx.py", resuming=False, progress=False) as run:
+        run.checkpoint(25, [({"a": jnp.arange(3.0)}, {"iteration": 25})])
+        run.checkpoint(25, [({"a": jnp.zeros(3)}, {"iteration": 25})])  # no error, nothing rewritten
+        run.checkpoint(26, [({"a": jnp.ones(3)}, {"iteration": 26})])
+    got, meta = common.restore_checkpoint(run_dir, {"a": jnp.zeros(3)}, "x_mjx.py", step=25)
+    np.testing.assert_array_equal(got["a"], np.arange(3.0))
+    assert common.latest_checkpoint(run_dir, "x_mjx.py") == 26
+
+
 def test_flush_writer_puts_everything_on_disk_and_writers_never_share_a_file(tmp_path):
     writer = common.summary_writer(str(tmp_path))
     for step in range(1, 40):
