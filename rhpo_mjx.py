@@ -947,7 +947,7 @@ def train(args: Args, progress: bool = True) -> str:
                 w.add_text(
                     "skills", f"phase {args.phase}, bank positions {list(sk.indices)}, episodes {list(sk.episodes)}"
                 )
-        iteration_fn = run.compiled(learner.iteration, ts, step=host["iteration"])
+        iteration_fn = run.compiled(learner.iteration, ts, step=host["iteration"], what="one iteration")
         for run_dir, sk in zip(run_dirs, skills):
             print(f"run {run_dir}: phase {args.phase}, skills at episodes {list(sk.episodes)}", file=sys.stderr)
         steps, total, bar = common.env_step_progress(run, host, f"{learner.learner_steps} learner steps")

@@ -792,7 +792,8 @@ def train(args: Args, progress: bool = True) -> str:
     state, host = common.curve_state(args, state, "sacx_mjx.py", step, eval_salt=12345)
 
     with common.session(seed_args, run_dirs, "sacx_mjx.py", resuming, progress) as run:
-        iteration_fn = run.compiled(learner.iteration, state, jnp.asarray(True), step=host["iteration"])
+        what = "one iteration"
+        iteration_fn = run.compiled(learner.iteration, state, jnp.asarray(True), step=host["iteration"], what=what)
         for run_dir in run_dirs:
             print(f"run {run_dir}: intentions {spec.intentions}", file=sys.stderr)
         steps, total, bar = common.env_step_progress(run, host, f"K={k} learner steps")

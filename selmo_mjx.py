@@ -994,13 +994,22 @@ def iterations_left(args: Args, episode_length: int, episodes: int, iterations: 
     return min(left, max(args.max_iterations - iterations, 0)) if args.max_iterations else left
 
 
+def ignored(args: Args) -> list[str]:
+    """One line for each evaluation or video flag given that this run does not read."""
+    video = ("video_at_episodes", "video_best_on")
+    if not args.evaluate_at_end:
+        unread = ("eval_snapshot_chunk", "capture_video", *video, "behaviour_novelty_threshold")
+        return common.ignored_flags(args, unread, "--no-evaluate-at-end skips the end-of-run evaluation")
+    return [] if args.capture_video else common.ignored_flags(args, video, "they choose what --capture-video films")
+
+
 def train(args: Args, progress: bool = True) -> str:
     """Run (or resume) a SelMo experiment; returns the (first seed's) run directory. A resume takes
     the run's config.json but for the RESUMABLE flags given (`parse_args`). With --num-seeds S the
     seeds run side by side, one run directory, bank and checkpoint each, until every seed has reached
     --total-episodes; each directory resumes as a one-seed run. SIGINT or SIGTERM stops the run after
     the iteration in flight, with a checkpoint, and raises common.Stopped."""
-    args, step, meta = common.start_run(args, "selmo_mjx.py", RESUMABLE, validate_args)
+    args, step, meta = common.start_run(args, "selmo_mjx.py", RESUMABLE, validate_args, ignored)
     resuming = step is not None
     if resuming:
         common.bank_check(os.path.join(args.resume, "bank"), meta["bank_count"])
@@ -1063,7 +1072,7 @@ def train(args: Args, progress: bool = True) -> str:
 
         # The bar shows at once what runs until the first iteration reports (minutes on a CPU).
         bar = run.progress_bar(S * args.total_episodes, episodes_done(), unit="ep")
-        if hosts[0]["last_snapshot_episodes"] < 0:
+        if hosts[0]["last_snapshot_episodes"] < 0 and not run.stop_signal():  # a resume takes it
             bar.set_postfix_str(f"{'evaluating' if args.eval_every_snapshots else 'saving'} the initial policy")
             for i in range(S):
                 snapshot(ts, i)  # the initial policy: episode 0 of every emergence timeline
@@ -1155,8 +1164,9 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         if args.evaluate is None:
             return train(args)
         unused = [f.name for f in dataclasses.fields(Args) if f.name not in EVAL_FLAGS]
-        for line in common.ignored_flags(args, unused, "--evaluate evaluates the bank with the run's own config"):
-            print(f"selmo_mjx.py: {line}", file=sys.stderr)
+        with common.flags_as_given():
+            for line in common.ignored_flags(args, unused, "--evaluate evaluates the bank with the run's own config"):
+                print(f"selmo_mjx.py: {line}", file=sys.stderr)
         validate_args(args)
         evaluate_run(args.evaluate, args)
 

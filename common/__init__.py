@@ -2,8 +2,9 @@
 
     io          atomic writes, file digests, a run's CSV tables (timeline, behaviour, learning curve)
     logs        third-party warnings to a run's log file instead of the terminal
-    cli         flags, a run's config.json, resume, and the one-line end of a command
-    run         the plumbing of a training run: W&B, writers, progress, stop signals, checkpoint timing
+    cli         flags, a run's config.json, resume
+    stop        how a command ends: one line and an exit status for bad input, a full disk, a signal
+    run         the plumbing of a training run: W&B, writers, progress, checkpoint timing
     cpu         what an iteration costs on a CPU, said before a run compiles
     parallel    data parallel over the devices of one host (selmo_mjx.py's replays and actors)
     checkpoint  THE checkpoint format (orbax, checksummed)
@@ -13,7 +14,7 @@
     plots       timelines, behaviour maps, learning curves; `python -m common` is their command line
     video       mp4s of snapshots
 
-Imports only run downward (io < logs < cli < cpu, run, checkpoint, bank < behaviour < plots < evaluate
+Imports only run downward (io < logs < cli < cpu < stop < run, checkpoint, bank < behaviour < plots < evaluate
 < video), and `import common` loads no JAX: the scripts' `--help` and their flag and resume checks
 answer before it. The names below are those the scripts, tests and docs use, e.g.
 `common.load_bank(path)` and `common.export_bank(src, dst, stride=10)`.
@@ -64,7 +65,6 @@ from common.checkpoint import (
 from common.cli import (
     CONFIG_JSON,
     CONFIG_VERSION,
-    Stopped,
     check_flags,
     check_run_root,
     check_seeds_and_replay,
@@ -72,14 +72,13 @@ from common.cli import (
     parse_env_config,
     flag,
     flag_text,
+    flags_as_given,
     ignored_flags,
     learning_starts_note,
-    os_error_text,
     parse_args,
     read_run_config,
     require_wandb,
     resumed_args,
-    run_command,
     run_config,
     write_run_config,
 )
@@ -151,9 +150,16 @@ from common.run import (
     show_progress,
     start_run,
     start_wandb,
+    summary_writer,
+)
+from common.stop import (
+    MADE_RUN_DIRS,
+    Stopped,
+    os_error_text,
+    remove_unstarted_run_dirs,
+    run_command,
     stop_notice,
     stop_on_signals,
-    summary_writer,
 )
 from common.video import (
     montage,

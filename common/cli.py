@@ -1,15 +1,13 @@
-"""The command line of the three scripts: flags, the run's config.json, resume, and how a command ends.
+"""The command line of the three scripts: flags, the run's config.json and resume.
 
     parse_args(Args, argv, script, resumable) -> Args      tyro; with --resume RUN, RUN's config.json
                                                            gives the defaults (`resumable` flags given win)
     write_run_config(run_dir, args) / read_run_config(...) the flags of a run, checked field by field
-    run_command(script, run)                               bad input, damaged files, a full disk or a
-                                                           stop signal end it with one line
 
 Data flow of a resume: the command line's `--resume RUN` -> RUN/config.json (`config_args` checks
 each value against its field's type) -> the Args a resume runs, with the flags a resume may change
 taken from the command line; any other flag given is named on stderr as ignored. Every refusal is
-one ValueError line that names its file and says what to do; `run_command` prints it as
+one ValueError line that names its file and says what to do; `common.run_command` prints it as
 `SCRIPT: error: ...` and exits with status 1.
 """
 
@@ -17,11 +15,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import errno
 import json
 import os
 import sys
-from typing import Any, Callable, Iterable, Literal, Mapping, Sequence
+from typing import Any, Iterable, Literal, Mapping, Sequence
 
 import tyro
 
@@ -56,13 +53,35 @@ def flag_text(field: str, value: Any) -> str:
     return f"{flag(field)} {value}"
 
 
+_parsed_given: set[str] | None = None  # the fields the last `parse_args` saw on its command line
+_given: set[str] | None = None  # those `ignored_flags` names, inside `flags_as_given`
+
+
+@contextlib.contextmanager
+def flags_as_given():
+    """Inside, `ignored_flags` names the flags the last `parse_args` saw given, even at their default
+    values, instead of those away from their defaults; that record is used once."""
+    global _parsed_given, _given
+    _given, _parsed_given = _parsed_given, None
+    try:
+        yield
+    finally:
+        _given = None
+
+
 def ignored_flags(args: Any, fields: Iterable[str], why: str) -> list[str]:
-    """One line for each of `fields` that `args` sets away from its default, which the run ignores
-    (`why` says why): a flag the user gave that changes nothing must not look as if it did."""
+    """One line for each of `fields` given (`flags_as_given`; else set away from its default) that
+    the run ignores (`why` says why): a flag the user gave that changes nothing must not look as if it did."""
     default = type(args)()
-    return [
-        f"{flag_text(f, getattr(args, f))} is ignored: {why}" for f in fields if getattr(args, f) != getattr(default, f)
-    ]
+    given = _given if _given is not None else {f for f in fields if getattr(args, f) != getattr(default, f)}
+    return [f"{flag_text(f, getattr(args, f))} is ignored: {why}" for f in fields if f in given]
+
+
+def _given_fields(cls: type, argv: Sequence[str]) -> set[str]:
+    """The fields of `cls` that `argv` names (--name, --name=value, --no-name), in either spelling."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    tokens = {t[2:].split("=")[0].replace("-", "_") for t in argv if t.startswith("--")}
+    return {n for n in names if n in tokens or f"no_{n}" in tokens}
 
 
 def check_run_root(run_root: str) -> None:
@@ -209,7 +228,9 @@ def parse_args(cls: type, argv: Sequence[str] | None, script: str, resumable: Se
     CONFIG_JSON gives the defaults: a flag not given keeps the run's value, and a flag given, even
     at its default value, replaces it where it is in `resumable`; any other flag given is ignored,
     with one line on stderr that says so."""
+    global _parsed_given
     args = tyro.cli(cls, args=argv)
+    _parsed_given = _given_fields(cls, sys.argv[1:] if argv is None else argv)
     if args.resume is None:
         return args
     saved = read_run_config(args.resume, cls, script)
@@ -252,51 +273,6 @@ def require_wandb() -> None:
             '--track needs the wandb package: pip install -e ".[track]" (or leave --track off; '
             "TensorBoard logs are written either way)"
         ) from None
-
-
-class Stopped(Exception):
-    """A run stopped by SIGINT or SIGTERM once its checkpoint was written (`stop_on_signals`); the
-    command exits with 128 + `signum` (130, 143), as a shell reports a process the signal killed."""
-
-    def __init__(self, signum: int, iteration: int, resume_command: str):
-        import signal
-
-        super().__init__(
-            f"stopped by {signal.Signals(signum).name} at iteration {iteration}, with its checkpoint; "
-            f"continue with: {resume_command}"
-        )
-        self.signum = signum
-
-
-def os_error_text(e: OSError) -> str:
-    """One line for a failed write or read: what, where, and what to do."""
-    where = f" ({e.filename})" if e.filename else ""
-    if e.errno == errno.ENOSPC:
-        return (
-            f"{e.strerror}{where}: free space on that disk; a run continues from its last checkpoint with "
-            "--resume RUN (the checkpoints written so far are intact)"
-        )
-    return f"{e.strerror or e}{where}"
-
-
-def run_command(script: str, run: Callable[[], Any]) -> Any:
-    """`run()` (a training or evaluation), ending the way a command line should: bad input and
-    damaged files (ValueError, KeyError) and failed writes (OSError: a full disk) as one line
-    `SCRIPT: error: ...` and exit status 1; a signal's stop (`Stopped`) as its one line and exit
-    status 128 + signal; a Ctrl-C outside training as one line and exit status 130, at once (the
-    computation in flight would otherwise hold the exit for minutes on a CPU)."""
-    try:
-        return run()
-    except Stopped as e:
-        print(f"{script}: {e}", file=sys.stderr)
-        raise SystemExit(128 + e.signum) from None
-    except (ValueError, KeyError) as e:
-        raise SystemExit(f"{script}: error: {e}") from None
-    except OSError as e:
-        raise SystemExit(f"{script}: error: {os_error_text(e)}") from None
-    except KeyboardInterrupt:
-        print(f"{script}: interrupted (Ctrl-C); the checkpoints written so far are intact", file=sys.stderr, flush=True)
-        os._exit(130)
 
 
 def parse_env_config(items: Sequence[str]) -> dict:

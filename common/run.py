@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import functools
 import json
 import math
@@ -33,9 +34,9 @@ import time
 from typing import Any, Callable, Iterable, Optional, Sequence
 
 from common.checkpoint import checkpoint_to_resume, save_checkpoint
-from common.cli import Stopped, check_run_root, parse_env_config, resumed_args, write_run_config
-from common.cpu import duration_text
+from common.cli import check_run_root, flags_as_given, parse_env_config, resumed_args, write_run_config
 from common.logs import THIRD_PARTY_LOG, quiet_third_party
+from common.stop import MADE_RUN_DIRS, Stopped, stop_notice, stop_on_signals
 
 CHECKPOINT_EVERY_S = 600.0
 """Default of every script's --checkpoint-every-s: a crash loses at most ~10 minutes (or one
@@ -88,7 +89,13 @@ def new_run_dirs(args: Any, seed_args: Sequence[Any]) -> list[str]:
         if os.path.exists(d):
             raise ValueError(f"run directory {d} exists; wait a second or change --exp-name")
     for d, a in zip(dirs, seed_args):
-        os.makedirs(d)
+        try:
+            os.makedirs(d)
+        except OSError as e:  # what check_run_root cannot see (e.g. /proc, where root may write)
+            if e.errno == errno.ENOSPC:
+                raise
+            raise ValueError(f"--run-root {args.run_root} cannot hold run directories ({e.strerror}: {d})") from None
+        MADE_RUN_DIRS.append(d)  # removed again if the command fails before its session starts
         write_run_config(d, a)
     return dirs
 
@@ -221,7 +228,10 @@ class Run:
         if step == self._checkpointed:
             return
         for i, (state, meta) in enumerate(states_and_metas):
-            self.writers[i] = flush_writer(self.writers[i])
+            try:
+                self.writers[i] = flush_writer(self.writers[i])
+            except OSError as e:  # a full disk: tensorboardX's error names no file
+                raise OSError(e.errno, e.strerror, e.filename or self.writers[i].logdir) from None
             save_checkpoint(self.run_dirs[i], step, state, meta)
         self._last_checkpoint, self._checkpointed = time.time(), step
 
@@ -235,13 +245,14 @@ class Run:
 def session(seed_args: Sequence[Any], run_dirs: Sequence[str], script: str, resuming: bool, progress: bool = True):
     """The `Run` of `run_dirs` (seed_args[i]'s in run_dirs[i]), all it opened closed on the way out."""
     args = seed_args[0]
+    MADE_RUN_DIRS[:] = [d for d in MADE_RUN_DIRS if d not in run_dirs]  # started: kept whatever happens
     with contextlib.ExitStack() as cleanup:
         run = Run(args, run_dirs, script, progress, cleanup)
         configs = [{k: v for k, v in dataclasses.asdict(a).items() if k != "resume"} for a in seed_args]
         if args.track:
             cleanup.callback(start_wandb(args, run_dirs[0], configs[0]))
         run.writers = [summary_writer(d) for d in run_dirs]
-        cleanup.callback(lambda: [w.close() for w in run.writers])  # the writers of the moment
+        cleanup.push(lambda failing, *_: close_writers(run.writers, failing is not None))  # those of the moment
         if not resuming:
             together = f" (trained in one process with seeds {[a.seed for a in seed_args]})" if len(configs) > 1 else ""
             for w, c in zip(run.writers, configs):
@@ -289,6 +300,25 @@ def flush_writer(writer):
     return summary_writer(writer.logdir)
 
 
+def close_writers(writers: Sequence[Any], failing: bool) -> None:
+    """Closes every writer. A close that fails (a full disk) is raised unless the run already fails,
+    whose error is the one to show. A writer that failed is marked closed and its thread stopped:
+    else tensorboardX's exit hook closes it again and its thread dies at exit, each with a traceback."""
+    errors = []
+    for w in writers:
+        try:
+            w.close()
+        except OSError as e:
+            errors.append(e)
+            for file_writer in (getattr(w, "all_writers", None) or {}).values():
+                events = file_writer.event_writer
+                events._closed = True
+                if events._worker is not None and events._worker.is_alive():
+                    events._worker.stop()
+    if errors and not failing:
+        raise errors[0]
+
+
 def keep_redrawing(bar, every_s: float = 10.0) -> Callable[[], None]:
     """Redraws the tqdm `bar` every `every_s` seconds from a daemon thread, so that its elapsed time
     moves while an iteration runs for minutes (a CPU) instead of looking hung; returns the function
@@ -311,68 +341,6 @@ def keep_redrawing(bar, every_s: float = 10.0) -> Callable[[], None]:
     return halt
 
 
-def stop_notice(signal_name: str, started: bool, iteration_s: float | None) -> str:
-    """The line printed as soon as a stop signal arrives: when the run will stop, and how to stop it now."""
-    if not started:
-        when = "once the compile ends (no iteration starts)"
-    else:
-        took = "under a second" if iteration_s and iteration_s < 1 else f"about {duration_text(iteration_s or 0)}"
-        when = "after the iteration in flight" + (f" (one takes {took} here)" if iteration_s else "")
-    return f"{signal_name}: the run stops {when} and writes a checkpoint; Ctrl-C again exits now, without one"
-
-
-def stop_on_signals(notice: Callable[[str], str]) -> tuple[Callable[[], int], Callable[[], None]]:
-    """From now on the first SIGINT or SIGTERM only asks the run to stop; returns (`received`,
-    `undo`): `received()` is that signal's number, or 0. The line `notice(signal name)` is printed
-    at once, and a second SIGINT ends the process at once (exit status 130), without a checkpoint.
-
-    Python runs signal handlers in the main thread only between bytecodes, so not while a compiled
-    iteration holds it for minutes (a CPU). The C-level handler also writes the signal's number to
-    a pipe (`signal.set_wakeup_fd`), and a thread that waits on that pipe prints and exits."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
-        return (lambda: 0), (lambda: None)
-    received: list[int] = []
-    read_fd, write_fd = os.pipe()
-    os.set_blocking(write_fd, False)
-    previous_fd = signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
-    previous = {s: signal.signal(s, lambda *_: None) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def say(line: str) -> None:
-        from tqdm import tqdm
-
-        tqdm.write(line, file=sys.stderr)  # above the progress bar, not inside it
-
-    def watch() -> None:
-        while (byte := os.read(read_fd, 1)) != b"\0":
-            signum = byte[0]
-            if signum not in previous:
-                continue
-            if not received:
-                received.append(signum)
-                say(notice(signal.Signals(signum).name))
-            elif signum == signal.SIGINT:
-                say("SIGINT again: exiting now, without a checkpoint")
-                sys.stderr.flush()
-                os._exit(128 + signum)
-
-    thread = threading.Thread(target=watch, name="stop-on-signals", daemon=True)
-    thread.start()
-
-    def undo() -> None:
-        signal.set_wakeup_fd(previous_fd)
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-        os.write(write_fd, b"\0")
-        thread.join()
-        os.close(read_fd)
-        os.close(write_fd)
-
-    return (lambda: received[0] if received else 0), undo
-
-
 def start_run(
     args: Any, script: str, resumable: Sequence[str], validate: Callable, ignored: Callable = lambda args: []
 ) -> tuple[Any, Optional[int], Optional[dict]]:
@@ -387,8 +355,8 @@ def start_run(
     else:
         check_run_root(args.run_root)
     validate(args)
-    if step is None:
-        for line in ignored(args):
+    with flags_as_given():  # the flags of the command line, where `parse_args` read one
+        for line in ignored(args) if step is None else ():
             print(f"{script}: {line}", file=sys.stderr)
     return args, step, meta
 

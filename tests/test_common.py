@@ -617,8 +617,8 @@ def test_run_command_ends_each_failure_in_one_line():
         (ValueError("--num-envs must be positive"), "x.py: error: --num-envs must be positive"),
         (
             OSError(errno.ENOSPC, "No space left on device", "runs/r/bank/chunk_1"),
-            "x.py: error: No space left on device (runs/r/bank/chunk_1): free space on that disk; a run continues "
-            "from its last checkpoint with --resume RUN (the checkpoints written so far are intact)",
+            "x.py: error: No space left on device (runs/r/bank/chunk_1): free space on that disk; a run with a "
+            "checkpoint continues from its last one with --resume RUN (the checkpoints written so far are intact)",
         ),
         (common.Stopped(15, 7, "python x.py --resume runs/r"), 143),
     ]:
@@ -723,6 +723,96 @@ def test_stop_on_signals_says_so_at_once_and_a_second_ctrl_c_exits_now():
     time.sleep(0.2)
     undo()
     assert received() == signal.SIGTERM and signal.getsignal(signal.SIGTERM) is not before
+
+
+def _child(code: str, *signals_after_ready: int):
+    """(exit status, stderr lines) of `code` run with `import common` in a child process from the
+    repository root; each of `signals_after_ready` is sent once the child prints 'ready'."""
+    import subprocess
+    import sys
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    child = subprocess.Popen(
+        [sys.executable, "-c", "import os, sys, time, common\n" + code],
+        cwd=repo,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    if signals_after_ready:
+        assert child.stdout.readline() == "ready\n"
+        for signum in signals_after_ready:
+            child.send_signal(signum)
+    status = child.wait(timeout=120)
+    return status, child.stderr.read().splitlines()
+
+
+def test_a_signal_or_failure_before_training_removes_the_new_run_directory(tmp_path):
+    # Before the session starts, a run directory holds only its config: it cannot be resumed, so a
+    # SIGTERM, a Ctrl-C or an error then takes it away again, with one line.
+    import signal
+
+    start = (
+        "import dataclasses\n"
+        f"args = dataclasses.replace(common.RunArgs(), run_root={str(tmp_path)!r})\n"
+        "args.env, args.exp_name = 'op3', 'x'\n"
+        "def run():\n"
+        "    d = common.new_run_dirs(args, [args])[0]\n"
+        "    print('ready', flush=True)\n"
+    )
+    for signum, name in ((signal.SIGTERM, "SIGTERM"), (signal.SIGINT, "Ctrl-C")):
+        status, err = _child(start + "    time.sleep(60)\ncommon.run_command('x.py', run)\n", signum)
+        assert status == 128 + signum and len(err) == 1, (status, err)
+        assert err[0].startswith(f"x.py: interrupted ({name}); {tmp_path}/op3__x__") and err[0].endswith(
+            "removed (it had not started)"
+        ), err
+        assert os.listdir(tmp_path) == []
+    status, err = _child(start + "    raise ValueError('bad input')\ncommon.run_command('x.py', run)\n")
+    assert status == 1 and err == ["x.py: error: bad input"] and os.listdir(tmp_path) == []
+    # once its session has started, the directory stays
+    status, err = _child(
+        start + "    with common.session([args], [d], 'x.py', resuming=False, progress=False):\n"
+        "        raise ValueError('bad input')\ncommon.run_command('x.py', run)\n"
+    )
+    assert status == 1 and err == ["x.py: error: bad input"] and len(os.listdir(tmp_path)) == 1
+
+
+def test_a_run_directory_that_cannot_be_made_names_the_run_root(tmp_path, monkeypatch):
+    import dataclasses
+    import errno
+
+    def refuse(path, *a, **kw):  # as /proc refuses root, whom os.access lets through
+        raise OSError(errno.ENOENT, "No such file or directory", path)
+
+    args = dataclasses.replace(common.RunArgs(), run_root=str(tmp_path))
+    args.env, args.exp_name = "op3", "x"
+    monkeypatch.setattr(os, "makedirs", refuse)
+    with pytest.raises(ValueError, match=rf"^--run-root {tmp_path} cannot hold run directories \(No such file or "):
+        common.new_run_dirs(args, [args])
+    assert common.MADE_RUN_DIRS == []
+
+
+def test_a_disk_that_fills_while_a_checkpoint_is_written_is_one_line(tmp_path):
+    # The writers' flush fails first (a full disk): its error, with the run directory, is the one line;
+    # closing the writers on the way out and tensorboardX's exit hook print nothing more.
+    status, err = _child(
+        "import errno, jax.numpy as jnp\n"
+        "from tensorboardX.event_file_writer import EventFileWriter\n"
+        f"run_dir = {str(tmp_path / 'run')!r}\n"
+        "def run():\n"
+        "    with common.session([common.RunArgs()], [run_dir], 'x.py', resuming=False, progress=False) as r:\n"
+        "        r.writers[0].add_scalar('x', 1.0, 1)\n"
+        "        def full(self):\n"
+        "            raise OSError(errno.ENOSPC, 'No space left on device')\n"
+        "        EventFileWriter.flush = full\n"
+        "        r.checkpoint(1, [({'a': jnp.arange(3.0)}, {})])\n"
+        "common.run_command('x.py', run)\n"
+    )
+    assert status == 1 and err == [
+        f"x.py: error: No space left on device ({tmp_path}/run): free space on that disk; a run with a checkpoint "
+        "continues from its last one with --resume RUN (the checkpoints written so far are intact)"
+    ], err
+    assert not os.path.exists(tmp_path / "run" / "checkpoints")
 
 
 def test_help_answers_before_jax_loads():

@@ -519,12 +519,16 @@ def test_flags_a_run_ignores_are_named(tmp_path, capsys, monkeypatch):
         "--learning-starts 1000 exceeds --replay-size 500: the learner starts once the replay is full",
     ]
     assert rh.ignored(rh.Args(bank="runs/x")) == []
-    # on the command line, before anything is built (here the env, which does not exist)
+    # on the command line, before anything is built (here the env, which does not exist), every flag
+    # given, even at its default value
     with pytest.raises(SystemExit, match="unknown env 'op4'"):
-        rh.main(["--phase", "none", "--bank", "runs/x", "--env", "op4", "--run-root", str(tmp_path)])
-    assert (
-        capsys.readouterr().err.splitlines()[0] == "rhpo_mjx.py: --bank runs/x is ignored: --phase none uses no skills"
-    )
+        rh.main(
+            ["--phase", "none", "--bank", "runs/x", "--num-skills", "5", "--env", "op4", "--run-root", str(tmp_path)]
+        )
+    assert capsys.readouterr().err.splitlines()[:2] == [
+        "rhpo_mjx.py: --bank runs/x is ignored: --phase none uses no skills",
+        "rhpo_mjx.py: --num-skills 5 is ignored: --phase none uses no skills",
+    ]
     # a resume's checks answer before anything is built
     monkeypatch.setattr(rh, "get_learner", lambda *a: pytest.fail("built before the resume checks"))
     run = tmp_path / "no_checkpoint"

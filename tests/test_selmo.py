@@ -14,6 +14,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 import types
 
 import jax
@@ -754,6 +755,61 @@ def test_damaged_checkpoint_is_one_line_and_nothing_else(runs, tmp_path):
     ), r.stderr[-3000:]
 
 
+def test_a_signal_during_the_compile_stops_before_the_initial_policy_is_saved(
+    tiny, runs, tmp_path, monkeypatch, capsys
+):
+    """SIGINT while the iteration compiles (minutes on a CPU): the run stops once the compile ends,
+    without evaluating or saving the initial policy, with checkpoint 0; resumed, it saves that policy
+    and ends bit-exactly where the run without a stop ends."""
+    _, _, learner = tiny
+    full, _, _ = runs
+    compiled = common.run.Run.compiled
+
+    def compiled_then_signal(self, *a, **kw):
+        fn = compiled(self, *a, **kw)
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.5)  # for the thread that watches for signals
+        return fn
+
+    monkeypatch.setattr(common.run.Run, "compiled", compiled_then_signal)
+    with pytest.raises(SystemExit) as e:
+        S.main(tiny_argv(tmp_path, exp_name="early", max_iterations=4))
+    monkeypatch.undo()
+    assert e.value.code == 130
+    (run,) = glob.glob(os.path.join(tmp_path, "op3__early__1__*"))
+    err = [line.split("\r")[-1] for line in capsys.readouterr().err.splitlines()]
+    assert [line for line in err if line.startswith("SIGINT")] == [
+        "SIGINT: the run stops once the compile or evaluation in flight ends (about a minute on a GPU, minutes on "
+        "a CPU) and writes a checkpoint; Ctrl-C again exits now, without one"
+    ]
+    assert err[-1] == (
+        f"selmo_mjx.py: stopped by SIGINT at iteration 0, with its checkpoint; continue with: "
+        f"python selmo_mjx.py --resume {run}"
+    )
+    assert os.listdir(os.path.join(run, "checkpoints")) == ["0"]
+    assert json.load(open(os.path.join(run, "bank", "manifest.json")))["chunks"] == []
+    S.train(S.parse_args(["--resume", run]), progress=False)
+    (ts_full, meta_full), (ts, meta) = _final_state(full, learner), _final_state(run, learner)
+    assert meta["iteration"] == 4 and meta["episodes"] == meta_full["episodes"]
+    for a, b in zip(jax.tree.leaves(ts_full), jax.tree.leaves(ts)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(
+        common.load_bank(os.path.join(run, "bank")).episodes, common.load_bank(os.path.join(full, "bank")).episodes
+    )
+
+
+def test_flags_a_new_run_does_not_read_are_named():
+    why = "--no-evaluate-at-end skips the end-of-run evaluation"
+    assert S.ignored(S.Args(evaluate_at_end=False, capture_video=True, video_best_on=("walk_forward",))) == [
+        f"--capture-video is ignored: {why}",
+        f"--video-best-on walk_forward is ignored: {why}",
+    ]
+    assert S.ignored(S.Args(video_at_episodes=(0, 100))) == [
+        "--video-at-episodes 0 100 is ignored: they choose what --capture-video films"
+    ]
+    assert S.ignored(S.Args(capture_video=True, video_at_episodes=(0, 100))) == []
+
+
 def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(
     tiny, runs, tmp_path, monkeypatch, capsys
 ):
@@ -839,8 +895,8 @@ def test_a_full_disk_is_one_line_and_keeps_what_was_written(tiny, tmp_path, monk
     msg = str(e.value)
     assert msg.startswith("selmo_mjx.py: error: No space left on device for a checkpoint of ") and "\n" not in msg, msg
     assert msg.endswith(
-        f"({run}/checkpoints/1): free space on that disk; a run continues from its last checkpoint "
-        "with --resume RUN (the checkpoints written so far are intact)"
+        f"({run}/checkpoints/1): free space on that disk; a run with a checkpoint continues from its last "
+        "one with --resume RUN (the checkpoints written so far are intact)"
     ), msg
     assert (
         not os.path.exists(os.path.join(run, "checkpoints")) and len(common.load_bank(os.path.join(run, "bank"))) == 1
