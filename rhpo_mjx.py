@@ -25,6 +25,7 @@ import time
 from typing import Any, Literal, NamedTuple, Optional, Sequence
 
 import common
+from common.skills import phase_interval, stack_skills
 
 
 # ==== Config ====
@@ -139,14 +140,6 @@ NOT_COMPUTATION = (
     *common.NOT_COMPUTATION,
     *"total_env_steps bank phase early mid late skill_seed allow_partial_interval eval_every eval_rollouts".split(),
 )
-# The skill flags each --phase does not read.
-PHASE_IGNORES = {
-    "none": ("bank", "num_skills", "skill_seed", "allow_partial_interval", "early", "mid", "late"),
-    "auto": ("skill_seed", "allow_partial_interval", "early", "mid", "late"),
-    "early": ("mid", "late"),
-    "mid": ("early", "late"),
-    "late": ("early", "mid"),
-}
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
@@ -787,75 +780,10 @@ def make_learner(args: Args, env, spec: Spec) -> Learner:
     return Learner(jax.jit(init), jax.jit(iteration, donate_argnums=0), eval_policy, K)
 
 
-# ==== Skills: K frozen snapshots from a SelMo bank ====
-class Skills(NamedTuple):
-    """The frozen components: stacked snapshot params (leading axis K) and how to run them."""
-
-    params: Any  # pytree, leading axis K; None when K = 0
-    indices: tuple  # positions in the bank
-    episodes: tuple  # training episodes of each chosen snapshot
-    obs_low: np.ndarray  # the bank's observation normaliser
-    obs_high: np.ndarray
-    init_scale: float  # the snapshots' Gaussian-head constants (bank config)
-    min_scale: float
-    bank_path: Optional[str]
-
-    @property
-    def num(self) -> int:
-        return len(self.indices)
-
-
-def _snapshot_scales(cfg: dict) -> tuple[float, float]:
-    """The snapshots' Gaussian-head constants (init_scale, min_scale) from their bank's config."""
-    return float(cfg.get("policy_init_scale", 0.7)), float(cfg.get("policy_min_scale", 1e-6))
-
-
-def phase_interval(args: Args) -> Optional[tuple[int, int]]:
-    """The episode interval of --phase early, mid or late; None for auto and none."""
-    return tuple(getattr(args, args.phase)) if args.phase in ("early", "mid", "late") else None
-
-
-def load_skills(args: Args, obs_size: int, act_size: int) -> Skills:
-    """The K frozen snapshots of `args` (none for --phase none); one-line errors for a missing,
-    damaged, wrong-env or wrong-shape bank and a too-short interval."""
-    if args.phase == "none":
-        return Skills(None, (), (), np.zeros(0, np.float32), np.zeros(0, np.float32), 0.7, 1e-6, None)
-    if not args.bank:
-        raise ValueError(
-            f"--phase {args.phase} needs --bank (a selmo_mjx.py run directory or bank); "
-            "use --phase none for the no-skill baseline"
-        )
-    path, bank = common.load_policy_bank(args.bank, args.env, obs_size, act_size)  # BankError says why
-    scales = _snapshot_scales(bank.config or {})
-    if args.phase == "auto":
-        later = int(np.sum(bank.episodes != 0))  # checked before an evaluation of the bank
-        if later < args.num_skills:
-            raise ValueError(
-                f"snapshot bank has {later} snapshots besides the initial policy, "
-                f"--num-skills {args.num_skills} needs at least {args.num_skills}"
-            )
-        bounds = (jnp.asarray(bank.obs_low), jnp.asarray(bank.obs_high))
-
-        def policy(params, obs):  # the snapshot's clipped mean, as selmo_mjx.py evaluates it
-            return jnp.clip(snapshot_apply(params, obs, bounds, *scales)[0], -1.0, 1.0)
-
-        behaviour = common.bank_behaviour(path, bank, common.make_env(args), policy)  # read, else evaluated
-        idx = common.auto_skill_indices(bank.episodes, behaviour, args.num_skills)
-    else:
-        seed = args.seed if args.skill_seed is None else args.skill_seed
-        idx = common.interval_skill_indices(
-            bank.episodes, phase_interval(args), args.num_skills, seed, args.allow_partial_interval
-        )
-    params = jax.tree.map(lambda x: np.asarray(x)[idx], bank.params)
-    return Skills(
-        params,
-        tuple(int(i) for i in idx),
-        tuple(int(bank.episodes[i]) for i in idx),
-        np.asarray(bank.obs_low, np.float32),
-        np.asarray(bank.obs_high, np.float32),
-        *scales,
-        path,
-    )
+# ==== Skills: K frozen snapshots from a SelMo bank (`common.load_skills`) ====
+def load_skills(args: Args, obs_size: int, act_size: int) -> common.Skills:
+    """The K frozen snapshots of `args` (none for --phase none), run by `snapshot_apply`."""
+    return common.load_skills(args, obs_size, act_size, snapshot_apply)
 
 
 # ==== Training loop ====
@@ -880,7 +808,7 @@ def validate_args(args: Args) -> None:
             raise ValueError(f"--{phase} interval must satisfy 0 <= lo < hi, got ({lo}, {hi})")
 
 
-def make_spec(args: Args, env, skills: Skills) -> Spec:
+def make_spec(args: Args, env, skills: common.Skills) -> Spec:
     floats = lambda x: tuple(np.asarray(x, np.float64).tolist())  # noqa: E731  (hashable, for the cache key)
     shapes = tuple(tuple(np.shape(x)[1:]) for x in jax.tree.leaves(skills.params))  # () without skills
     env_part = (int(env.observation_size), int(env.action_size), *map(floats, env.observation_bounds))
@@ -888,24 +816,10 @@ def make_spec(args: Args, env, skills: Skills) -> Spec:
     return Spec(*env_part, *skill_part, shapes, int(env.episode_length))
 
 
-def stack_skills(skills: Sequence[Skills]):
-    """The seeds' frozen snapshot params stacked [S, K, ...] (None without skills)."""
-    if skills[0].params is None:
-        return None
-    return jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *[sk.params for sk in skills])
-
-
 def ignored(args: Args) -> list[str]:
-    """One line for each flag given that this run does not read (PHASE_IGNORES), and for a
+    """One line for each flag given that this run does not read (`common.PHASE_IGNORES`), and for a
     learning start that the replay size caps."""
-    why = {
-        "none": "--phase none uses no skills",
-        "auto": "--phase auto picks the skills that cover the bank's behaviours",
-    }
-    notes = common.ignored_flags(
-        args, PHASE_IGNORES[args.phase], why.get(args.phase, f"--phase {args.phase} draws from --{args.phase}")
-    )
-    return notes + common.learning_starts_note(args)
+    return common.phase_ignored(args) + common.learning_starts_note(args)
 
 
 def train(args: Args, progress: bool = True) -> str:

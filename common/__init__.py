@@ -9,12 +9,13 @@
     checkpoint  THE checkpoint format (orbax, checksummed)
     bank        THE snapshot bank of a SelMo run
     evaluate    the batched evaluation protocol, a bank's emergence timeline and behaviour map
+    skills      the frozen snapshots an RHPO run draws from a SelMo bank (a phase, or the behaviour map's cover)
     behaviour   behaviour descriptors, novelty, phases, the covering choice of snapshots
     plots       timelines, behaviour maps, learning curves; `python -m common` is their command line
     video       mp4s of snapshots
 
 Imports only run downward (io < logs < cli < cpu, run, checkpoint, bank < behaviour < plots < evaluate
-< video), and `import common` loads no JAX: the scripts' `--help` and their flag and resume checks
+< skills, video), and `import common` loads no JAX: the scripts' `--help` and their flag and resume checks
 answer before it. The names below are those the scripts, tests and docs use, e.g.
 `common.load_bank(path)` and `common.export_bank(src, dst, stride=10)`.
 """
@@ -131,7 +132,7 @@ from common.plots import (
     smoothing_label,
     timeline_png_size,
 )
-from common.cpu import cpu_expectation, cpu_iteration_s, duration_text
+from common.cpu import cpu_expectation, cpu_iteration_s, duration_text, quick_look
 from common.run import (
     CHECKPOINT_EVERY_S,
     NOT_COMPUTATION,
@@ -155,6 +156,7 @@ from common.run import (
     stop_on_signals,
     summary_writer,
 )
+from common.skills import PHASE_IGNORES, Skills, load_skills, phase_ignored, phase_interval, stack_skills
 from common.video import (
     montage,
     offscreen_gl_problem,
