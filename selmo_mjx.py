@@ -238,29 +238,18 @@ def make_networks(args: Args, obs_size: int, act_size: int) -> tuple[Policy, Cri
     )
 
 
-def policy_module_from_params(params, init_scale: float = 0.7, min_scale: float = 1e-6) -> Policy:
-    """The `Policy` whose layer sizes match `params` (unstacked or stacked: the last axis counts)."""
+def policy_apply(params, obs, obs_bounds, init_scale: float = 0.7, min_scale: float = 1e-6):
+    """(mean, stddev) of a `Policy` (layer sizes read from `params`) at RAW observations `obs`,
+    normalised with `obs_bounds` = (low, high), e.g. `bank.obs_bounds`; the scales are in `bank.config`."""
     p = params["params"]
     hidden = tuple(int(p[f"hidden_{i}"]["kernel"].shape[-1]) for i in range(len(p) - 2))
-    return Policy(int(p["mean"]["kernel"].shape[-1]), hidden, init_scale, min_scale)
-
-
-def policy_apply(params, obs, obs_bounds, init_scale: float = 0.7, min_scale: float = 1e-6):
-    """(mean, stddev) of the Gaussian policy at RAW observations `obs` (normalised here).
-
-    `obs_bounds` = (low, high), e.g. `bank.obs_bounds`; `init_scale`/`min_scale` are in
-    `bank.config`. To run every snapshot of a bank at once:
-        jax.vmap(policy_apply, in_axes=(0, None, None))(bank.params, obs, bank.obs_bounds)
-    """
-    module = policy_module_from_params(params, init_scale, min_scale)
+    module = Policy(int(p["mean"]["kernel"].shape[-1]), hidden, init_scale, min_scale)
     return module.apply(params, normalize_obs(obs, *obs_bounds))
 
 
 def policy_mean(params, obs, obs_bounds):
-    """Deterministic action (policy mean, clipped to [-1, 1]) at RAW observations.
-
-    actions = jax.vmap(policy_mean, in_axes=(0, None, None))(bank.params, obs, bank.obs_bounds)
-    """
+    """Deterministic action (policy mean, clipped to [-1, 1]) at RAW observations; a bank's at once:
+    jax.vmap(policy_mean, in_axes=(0, None, None))(bank.params, obs, bank.obs_bounds)."""
     return jnp.clip(policy_apply(params, obs, obs_bounds)[0], -1.0, 1.0)
 
 
@@ -630,9 +619,7 @@ def make_learner(args: Args, env) -> Learner:
     tasks = tuple(env.task_names)
     N, T = args.num_envs, args.traj_len
     k_model, k_policy = learner_steps(args)
-    D = parallel.num_devices(args.num_devices)
-    if D > jax.device_count():
-        raise ValueError(f"--num-devices {D} but only {jax.device_count()} device(s) visible")
+    D = parallel.check_devices(args.num_devices)
     dev = parallel.devices(D)
     B = args.batch_size // D  # this device's share of the batch (all of it on one device)
 
@@ -922,15 +909,8 @@ def validate_args(args: Args) -> None:
         )
     if args.episode_length is not None and args.episode_length <= 0:
         raise ValueError(f"--episode-length must be positive, got {args.episode_length}")
-    d = parallel.num_devices(args.num_devices)
-    for name in ["num_envs", "batch_size", "model_replay_size", "policy_replay_size"]:
-        if getattr(args, name) % d:
-            raise ValueError(
-                f"{common.flag(name)} {getattr(args, name)} is not divisible by --num-devices {d}: every device "
-                "holds an equal share"
-            )
-    if d > jax.device_count():
-        raise ValueError(f"--num-devices {d} but only {jax.device_count()} device(s) visible")
+    split = ("num_envs", "batch_size", "model_replay_size", "policy_replay_size")
+    d = parallel.check_devices(args.num_devices, {common.flag(name): getattr(args, name) for name in split})
     if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
         raise ValueError(
             "--track logs one W&B run per process: use --num-seeds 1 with --track "
@@ -1116,11 +1096,6 @@ def train(args: Args, progress: bool = True) -> str:
     return run_dirs[0]
 
 
-# A run small enough to watch on a CPU; JACO at 32 envs, below the size that hangs (docs/troubleshooting.md).
-QUICK_LOOK = dict(num_envs=64, total_episodes=2000, model_replay_size=4096, policy_replay_size=4096)
-QUICK_LOOK_ENVS = {"jaco": 32}
-
-
 def cpu_iteration_s(args: Args) -> float:
     """What an iteration of `args` takes on 2 CPU cores (`common.cpu_iteration_s`)."""
     k_model, k_policy = learner_steps(args)
@@ -1129,18 +1104,10 @@ def cpu_iteration_s(args: Args) -> float:
 
 
 def cpu_expectation(args: Args, episode_length: int, iterations_done: int = 0, episodes_done: int = 0) -> str:
-    """Two lines, printed before compiling on a CPU: what an iteration and the rest of the run will
-    take (`cpu_iteration_s`), and the flags of a quick look (`common.cpu_expectation`)."""
-    quick = {**QUICK_LOOK, "num_envs": QUICK_LOOK_ENVS.get(args.env, QUICK_LOOK["num_envs"])}
-    hang = args.env == "jaco" and args.num_envs > 64
-    return common.cpu_expectation(
-        f"selmo_mjx.py --env {args.env}",
-        iterations_left(args, episode_length, episodes_done, iterations_done),
-        quick,
-        "; JACO above 64 envs has hung on 2 cores (docs/troubleshooting.md)" if hang else "",
-        iteration_s=cpu_iteration_s(args),
-        quick_iteration_s=cpu_iteration_s(Args(env=args.env, **quick)),
-    )
+    """The two lines printed before compiling on a CPU (`common.cpu_expectation`)."""
+    left = iterations_left(args, episode_length, episodes_done, iterations_done)
+    quick_s = cpu_iteration_s(Args(env=args.env, **common.quick_look(args.env)))
+    return common.cpu_expectation("selmo_mjx.py", args.env, args.num_envs, left, cpu_iteration_s(args), quick_s)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:

@@ -2,6 +2,7 @@
 one-axis mesh, generic over which fields of the train state are split (Brax's training/pmap.py
 plays this part for Brax's agents). It imports no script.
 
+    D = parallel.check_devices(requested)   D of --num-devices, refused in one line where it cannot run
     devices = parallel.devices(D)           the collectives the per-device code calls: `mean` of
                                             gradients and stats, `sum` of counts, `own_key`, ...
     layer = parallel.data_parallel(init, iteration, sharded_fields, D)
@@ -18,7 +19,7 @@ With D = 1 `devices` are identities and `data_parallel` is plain `jax.jit`: one 
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence
 
 import numpy as np
 
@@ -42,6 +43,20 @@ class Devices(NamedTuple):
 def num_devices(requested: int) -> int:
     """D: `requested`, or all visible devices for 0."""
     return requested or jax.device_count()
+
+
+def check_devices(requested: int, shares: Optional[Mapping[str, int]] = None) -> int:
+    """D of `requested` (`num_devices`); a one-line ValueError unless each of `shares` (flag -> size
+    of what every device holds an equal part of) divides by D and D devices are visible."""
+    count = num_devices(requested)
+    for flag, size in (shares or {}).items():
+        if size % count:
+            raise ValueError(
+                f"{flag} {size} is not divisible by --num-devices {count}: every device holds an equal share"
+            )
+    if count > jax.device_count():
+        raise ValueError(f"--num-devices {count} but only {jax.device_count()} device(s) visible")
+    return count
 
 
 def devices(count: int) -> Devices:

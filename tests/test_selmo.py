@@ -679,7 +679,7 @@ def test_a_cpu_run_says_what_to_expect_at_once(runs):
     assert "hung" not in S.cpu_expectation(S.Args(env="jaco", num_envs=64), 400)  # 64 envs ran
     # The quick looks' estimates lie within 1.5x of what they took (BENCHMARKS.md, On a CPU).
     for env, measured_s in [("op3", 25.3), ("jaco", 14.0)]:
-        quick = S.Args(env=env, **{**S.QUICK_LOOK, "num_envs": S.QUICK_LOOK_ENVS.get(env, S.QUICK_LOOK["num_envs"])})
+        quick = S.Args(env=env, **common.quick_look(env))
         assert measured_s / 1.5 < S.cpu_iteration_s(quick) < measured_s * 1.5
 
 
