@@ -143,16 +143,14 @@ NOT_COMPUTATION = (
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
-    """The Args of a command line (default sys.argv); with --resume RUN, RUN's config with the
-    RESUMABLE flags that were given (`common.parse_args`)."""
+    """The Args of `argv` (default sys.argv); with --resume RUN, RUN's config but the RESUMABLE flags given."""
     return common.parse_args(Args, argv, "rhpo_mjx.py", RESUMABLE)
 
 
 if __name__ == "__main__" and {"-h", "--help"} & set(sys.argv[1:]):
     parse_args()  # prints the help and exits before JAX and MJX load, which takes seconds
 
-# XLA's CPU fusion emitters make MJX's kinematic chains hundreds of times slower: importing envs sets
-# XLA's CPU flag where this jaxlib knows it (envs/__init__), which must happen before JAX makes its backend.
+# envs goes first: it turns off XLA's CPU fusion emitters, which slow MJX hundreds of times, before JAX loads.
 import envs  # noqa: E402
 import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402

@@ -148,16 +148,14 @@ RESUMABLE = RUN_LENGTH_FLAGS + EVAL_FLAGS
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
-    """The Args of a command line (default sys.argv); with --resume RUN, RUN's config with the
-    RESUMABLE flags that were given (`common.parse_args`)."""
+    """The Args of `argv` (default sys.argv); with --resume RUN, RUN's config but the RESUMABLE flags given."""
     return common.parse_args(Args, argv, "selmo_mjx.py", RESUMABLE)
 
 
 if __name__ == "__main__" and {"-h", "--help"} & set(sys.argv[1:]):
     parse_args()  # prints the help and exits before JAX and MJX load, which takes seconds
 
-# XLA's CPU fusion emitters make MJX's kinematic chains hundreds of times slower: importing envs sets
-# XLA's CPU flag where this jaxlib knows it (envs/__init__), which must happen before JAX makes its backend.
+# envs goes first: it turns off XLA's CPU fusion emitters, which slow MJX hundreds of times, before JAX loads.
 import envs  # noqa: E402
 import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
@@ -278,9 +276,7 @@ def update_err_mean(err_mean, sq_err, count, rate: float):
 
 def reward_dim_scale(err_mean, dim_weights, floor: float):
     """[D] weights of the squared errors under --normalize-reward-dims: m_bar / max(m_d, floor * m_bar),
-    m_bar the mean running error over the reward's dimensions. An always mispredicted dimension (touch)
-    counts as a typical one; one usually predicted well weighs up to 1/floor more when it is suddenly
-    wrong (a lifted cube's height). On typical data the reward keeps the paper's scale."""
+    m_bar the mean running error over the reward's dimensions (docs/choices.md, "curiosity reward per dimension")."""
     m_bar = jnp.sum(err_mean * dim_weights) / jnp.maximum(jnp.sum(dim_weights), 1.0)
     return m_bar / jnp.maximum(jnp.maximum(err_mean, floor * m_bar), 1e-12)
 
@@ -433,15 +429,10 @@ def trace_coefficients(log_rho, retrace_lambda: float):
 
 def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount):
     """Retrace Q targets of one trajectory (all inputs [T]; Munos et al. 2016), with target networks:
-
-    G_{T-1} = r + g (1 - term) V(s'_{T-1})
-    G_t     = r_t + g (1 - term_t) [V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1}))]
-
+    G_t = r_t + g (1 - term_t) [V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1}))], c_T = 0.
     v_next[t] = E_pi Q_target(s'_t, .) at the TRUE next observation, q_taken[t] = Q_target(s_t, a_t),
-    c[t] = lambda min(1, pi/mu); the trace is cut where an episode ended (episode_end, termination or
-    truncation); terminal steps never bootstrap, truncated ones bootstrap from V(s'_t). G_t = a_t +
-    b_t G_{t+1} is affine, so it runs as a parallel scan in log2(T) rounds, not T rounds of tiny kernels.
-    """
+    c[t] = lambda min(1, pi/mu); terminal steps never bootstrap, truncated ones do. G_t = a_t + b_t G_{t+1}
+    is affine: a parallel scan in log2(T) rounds, not T rounds of tiny kernels."""
     shift = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])  # noqa: E731  (x_{t+1}, 0 at T)
     keep = discount * (1.0 - terminal)
     b = keep * (1.0 - episode_end) * shift(c)
@@ -455,11 +446,9 @@ def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount)
 
 def value_rows(obs, next_obs, truncation, one_truncation_per_trajectory: bool):
     """The states [B, R, O] at which the target policy and critic run, and the row of each s'_t
-    ([B, T] int), so that V(s'_t) = V[rows[t]]. Rows 0..T-1 are s_0..s_{T-1}; since s'_t = s_{t+1}
-    inside an episode, two more rows suffice when at most one time limit falls in a trajectory:
-    s'_{T-1} and the true last observation of the truncation (after a termination Retrace does not
-    bootstrap). R = T + 2 instead of 2T halves the critic's sampled-action pass (~85% of the FLOPs).
-    """
+    ([B, T] int): V(s'_t) = V[rows[t]]. Rows 0..T-1 are s_0..s_{T-1}; as s'_t = s_{t+1} inside an
+    episode, two more rows suffice where at most one time limit falls in a trajectory: s'_{T-1} and the
+    truncated step's true s' (a termination never bootstraps). R = T + 2, not 2T, halves the critic's pass."""
     B, T = truncation.shape
     if not one_truncation_per_trajectory:
         return jnp.concatenate([obs, next_obs], axis=1), jnp.broadcast_to(T + jnp.arange(T), (B, T))
@@ -489,8 +478,10 @@ def replay_init(capacity: int, example: dict) -> Replay:
 
 
 def _write(replay: Replay, slots, items: dict) -> Replay:
+    """`items` written into `slots` (their counters reset), the size grown by their number."""
     data = {k: replay.data[k].at[slots].set(items[k]) for k in replay.data}
-    return replay._replace(data=data, count=replay.count.at[slots].set(0))
+    size = jnp.minimum(replay.size + slots.shape[0], replay.count.shape[0])
+    return replay._replace(data=data, count=replay.count.at[slots].set(0), size=size)
 
 
 def replay_insert_random(replay: Replay, items: dict, key) -> Replay:
@@ -502,16 +493,13 @@ def replay_insert_random(replay: Replay, items: dict, key) -> Replay:
     random_old = jax.lax.top_k(scores, n)[1]
     free = cap - replay.size
     slots = jnp.where(i < free, replay.size + i, random_old[jnp.clip(i - free, 0, n - 1)])
-    replay = _write(replay, slots, items)
-    return replay._replace(size=jnp.minimum(replay.size + n, cap))
+    return _write(replay, slots, items)
 
 
 def replay_insert_fifo(replay: Replay, items: dict) -> Replay:
     """Append B items in a ring: the oldest items are evicted first."""
     cap, n = replay.count.shape[0], next(iter(items.values())).shape[0]
-    slots = (replay.ptr + jnp.arange(n)) % cap
-    replay = _write(replay, slots, items)
-    return replay._replace(size=jnp.minimum(replay.size + n, cap), ptr=(replay.ptr + n) % cap)
+    return _write(replay, (replay.ptr + jnp.arange(n)) % cap, items)._replace(ptr=(replay.ptr + n) % cap)
 
 
 def replay_eligible(replay: Replay, max_samples: int):
@@ -556,9 +544,7 @@ class TrainState(NamedTuple):
 
 
 class Learner(NamedTuple):
-    """The pure functions of one configuration (built once per run by `make_learner`).
-
-    The step and update functions are per device: with D > 1 run them through `distribute`."""
+    """The functions of one configuration (`make_learner`); the steps and updates are per device (`distribute`)."""
 
     init: Any  # key -> TrainState (jitted; placed with `sharding` when D > 1)
     iteration: Any  # TrainState -> (TrainState, metrics) (jitted, state donated)
@@ -575,8 +561,7 @@ class Learner(NamedTuple):
 
 def learner_steps(args: Args) -> tuple[int, int]:
     """(model steps, policy steps) per iteration: K = N * samples_per_insert / B, so each inserted
-    trajectory is drawn ~32 times, the cap n_max (the paper's ratio with one actor). A step is skipped
-    while its replay holds fewer than B eligible items."""
+    trajectory is drawn ~32 times, the cap n_max (the paper's ratio with one actor)."""
     k = max(1, round(args.num_envs * args.samples_per_insert / args.batch_size))
     return k, int(round(k * args.policy_steps_ratio))
 
@@ -788,10 +773,8 @@ def make_learner(args: Args, env) -> Learner:
 
         o_mean, o_std = policy.apply(policy_params, s)
         mpo, stats = mpo_loss(duals, o_mean, o_std, t_mean, t_std, sampled, q_improve, args)
-        stats.update(
-            {"losses/critic_loss": critic_loss, "critic/q_mean": jnp.mean(q), "critic/target_mean": jnp.mean(g)}
-        )
-        stats["critic/retrace_c_mean"] = jnp.mean(c)
+        stats.update({"losses/critic_loss": critic_loss, "critic/q_mean": jnp.mean(q)})
+        stats.update({"critic/target_mean": jnp.mean(g), "critic/retrace_c_mean": jnp.mean(c)})
         return mpo + critic_loss, stats
 
     grad_fn = jax.grad(policy_losses, argnums=(0, 1, 2), has_aux=True)
