@@ -148,16 +148,14 @@ RESUMABLE = RUN_LENGTH_FLAGS + EVAL_FLAGS
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
-    """The Args of a command line (default sys.argv); with --resume RUN, RUN's config with the
-    RESUMABLE flags that were given (`common.parse_args`)."""
+    """The Args of `argv` (default sys.argv); with --resume RUN, RUN's config but the RESUMABLE flags given."""
     return common.parse_args(Args, argv, "selmo_mjx.py", RESUMABLE)
 
 
 if __name__ == "__main__" and {"-h", "--help"} & set(sys.argv[1:]):
     parse_args()  # prints the help and exits before JAX and MJX load, which takes seconds
 
-# XLA's CPU fusion emitters make MJX's kinematic chains hundreds of times slower: importing envs sets
-# XLA's CPU flag where this jaxlib knows it (envs/__init__), which must happen before JAX makes its backend.
+# envs goes first: it turns off XLA's CPU fusion emitters, which slow MJX hundreds of times, before JAX loads.
 import envs  # noqa: E402
 import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
@@ -238,29 +236,18 @@ def make_networks(args: Args, obs_size: int, act_size: int) -> tuple[Policy, Cri
     )
 
 
-def policy_module_from_params(params, init_scale: float = 0.7, min_scale: float = 1e-6) -> Policy:
-    """The `Policy` whose layer sizes match `params` (unstacked or stacked: the last axis counts)."""
+def policy_apply(params, obs, obs_bounds, init_scale: float = 0.7, min_scale: float = 1e-6):
+    """(mean, stddev) of a `Policy` (layer sizes read from `params`) at RAW observations `obs`,
+    normalised with `obs_bounds` = (low, high), e.g. `bank.obs_bounds`; the scales are in `bank.config`."""
     p = params["params"]
     hidden = tuple(int(p[f"hidden_{i}"]["kernel"].shape[-1]) for i in range(len(p) - 2))
-    return Policy(int(p["mean"]["kernel"].shape[-1]), hidden, init_scale, min_scale)
-
-
-def policy_apply(params, obs, obs_bounds, init_scale: float = 0.7, min_scale: float = 1e-6):
-    """(mean, stddev) of the Gaussian policy at RAW observations `obs` (normalised here).
-
-    `obs_bounds` = (low, high), e.g. `bank.obs_bounds`; `init_scale`/`min_scale` are in
-    `bank.config`. To run every snapshot of a bank at once:
-        jax.vmap(policy_apply, in_axes=(0, None, None))(bank.params, obs, bank.obs_bounds)
-    """
-    module = policy_module_from_params(params, init_scale, min_scale)
+    module = Policy(int(p["mean"]["kernel"].shape[-1]), hidden, init_scale, min_scale)
     return module.apply(params, normalize_obs(obs, *obs_bounds))
 
 
 def policy_mean(params, obs, obs_bounds):
-    """Deterministic action (policy mean, clipped to [-1, 1]) at RAW observations.
-
-    actions = jax.vmap(policy_mean, in_axes=(0, None, None))(bank.params, obs, bank.obs_bounds)
-    """
+    """Deterministic action (policy mean, clipped to [-1, 1]) at RAW observations; a bank's at once:
+    jax.vmap(policy_mean, in_axes=(0, None, None))(bank.params, obs, bank.obs_bounds)."""
     return jnp.clip(policy_apply(params, obs, obs_bounds)[0], -1.0, 1.0)
 
 
@@ -289,9 +276,7 @@ def update_err_mean(err_mean, sq_err, count, rate: float):
 
 def reward_dim_scale(err_mean, dim_weights, floor: float):
     """[D] weights of the squared errors under --normalize-reward-dims: m_bar / max(m_d, floor * m_bar),
-    m_bar the mean running error over the reward's dimensions. An always mispredicted dimension (touch)
-    counts as a typical one; one usually predicted well weighs up to 1/floor more when it is suddenly
-    wrong (a lifted cube's height). On typical data the reward keeps the paper's scale."""
+    m_bar the mean running error over the reward's dimensions (docs/choices.md, "curiosity reward per dimension")."""
     m_bar = jnp.sum(err_mean * dim_weights) / jnp.maximum(jnp.sum(dim_weights), 1.0)
     return m_bar / jnp.maximum(jnp.maximum(err_mean, floor * m_bar), 1e-12)
 
@@ -444,15 +429,10 @@ def trace_coefficients(log_rho, retrace_lambda: float):
 
 def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount):
     """Retrace Q targets of one trajectory (all inputs [T]; Munos et al. 2016), with target networks:
-
-    G_{T-1} = r + g (1 - term) V(s'_{T-1})
-    G_t     = r_t + g (1 - term_t) [V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1}))]
-
+    G_t = r_t + g (1 - term_t) [V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q(s_{t+1}, a_{t+1}))], c_T = 0.
     v_next[t] = E_pi Q_target(s'_t, .) at the TRUE next observation, q_taken[t] = Q_target(s_t, a_t),
-    c[t] = lambda min(1, pi/mu); the trace is cut where an episode ended (episode_end, termination or
-    truncation); terminal steps never bootstrap, truncated ones bootstrap from V(s'_t). G_t = a_t +
-    b_t G_{t+1} is affine, so it runs as a parallel scan in log2(T) rounds, not T rounds of tiny kernels.
-    """
+    c[t] = lambda min(1, pi/mu); terminal steps never bootstrap, truncated ones do. G_t = a_t + b_t G_{t+1}
+    is affine: a parallel scan in log2(T) rounds, not T rounds of tiny kernels."""
     shift = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])  # noqa: E731  (x_{t+1}, 0 at T)
     keep = discount * (1.0 - terminal)
     b = keep * (1.0 - episode_end) * shift(c)
@@ -466,11 +446,9 @@ def retrace_targets(reward, terminal, episode_end, q_taken, v_next, c, discount)
 
 def value_rows(obs, next_obs, truncation, one_truncation_per_trajectory: bool):
     """The states [B, R, O] at which the target policy and critic run, and the row of each s'_t
-    ([B, T] int), so that V(s'_t) = V[rows[t]]. Rows 0..T-1 are s_0..s_{T-1}; since s'_t = s_{t+1}
-    inside an episode, two more rows suffice when at most one time limit falls in a trajectory:
-    s'_{T-1} and the true last observation of the truncation (after a termination Retrace does not
-    bootstrap). R = T + 2 instead of 2T halves the critic's sampled-action pass (~85% of the FLOPs).
-    """
+    ([B, T] int): V(s'_t) = V[rows[t]]. Rows 0..T-1 are s_0..s_{T-1}; as s'_t = s_{t+1} inside an
+    episode, two more rows suffice where at most one time limit falls in a trajectory: s'_{T-1} and the
+    truncated step's true s' (a termination never bootstraps). R = T + 2, not 2T, halves the critic's pass."""
     B, T = truncation.shape
     if not one_truncation_per_trajectory:
         return jnp.concatenate([obs, next_obs], axis=1), jnp.broadcast_to(T + jnp.arange(T), (B, T))
@@ -500,8 +478,10 @@ def replay_init(capacity: int, example: dict) -> Replay:
 
 
 def _write(replay: Replay, slots, items: dict) -> Replay:
+    """`items` written into `slots` (their counters reset), the size grown by their number."""
     data = {k: replay.data[k].at[slots].set(items[k]) for k in replay.data}
-    return replay._replace(data=data, count=replay.count.at[slots].set(0))
+    size = jnp.minimum(replay.size + slots.shape[0], replay.count.shape[0])
+    return replay._replace(data=data, count=replay.count.at[slots].set(0), size=size)
 
 
 def replay_insert_random(replay: Replay, items: dict, key) -> Replay:
@@ -513,16 +493,13 @@ def replay_insert_random(replay: Replay, items: dict, key) -> Replay:
     random_old = jax.lax.top_k(scores, n)[1]
     free = cap - replay.size
     slots = jnp.where(i < free, replay.size + i, random_old[jnp.clip(i - free, 0, n - 1)])
-    replay = _write(replay, slots, items)
-    return replay._replace(size=jnp.minimum(replay.size + n, cap))
+    return _write(replay, slots, items)
 
 
 def replay_insert_fifo(replay: Replay, items: dict) -> Replay:
     """Append B items in a ring: the oldest items are evicted first."""
     cap, n = replay.count.shape[0], next(iter(items.values())).shape[0]
-    slots = (replay.ptr + jnp.arange(n)) % cap
-    replay = _write(replay, slots, items)
-    return replay._replace(size=jnp.minimum(replay.size + n, cap), ptr=(replay.ptr + n) % cap)
+    return _write(replay, (replay.ptr + jnp.arange(n)) % cap, items)._replace(ptr=(replay.ptr + n) % cap)
 
 
 def replay_eligible(replay: Replay, max_samples: int):
@@ -567,9 +544,7 @@ class TrainState(NamedTuple):
 
 
 class Learner(NamedTuple):
-    """The pure functions of one configuration (built once per run by `make_learner`).
-
-    The step and update functions are per device: with D > 1 run them through `distribute`."""
+    """The functions of one configuration (`make_learner`); the steps and updates are per device (`distribute`)."""
 
     init: Any  # key -> TrainState (jitted; placed with `sharding` when D > 1)
     iteration: Any  # TrainState -> (TrainState, metrics) (jitted, state donated)
@@ -586,8 +561,7 @@ class Learner(NamedTuple):
 
 def learner_steps(args: Args) -> tuple[int, int]:
     """(model steps, policy steps) per iteration: K = N * samples_per_insert / B, so each inserted
-    trajectory is drawn ~32 times, the cap n_max (the paper's ratio with one actor). A step is skipped
-    while its replay holds fewer than B eligible items."""
+    trajectory is drawn ~32 times, the cap n_max (the paper's ratio with one actor)."""
     k = max(1, round(args.num_envs * args.samples_per_insert / args.batch_size))
     return k, int(round(k * args.policy_steps_ratio))
 
@@ -630,9 +604,7 @@ def make_learner(args: Args, env) -> Learner:
     tasks = tuple(env.task_names)
     N, T = args.num_envs, args.traj_len
     k_model, k_policy = learner_steps(args)
-    D = parallel.num_devices(args.num_devices)
-    if D > jax.device_count():
-        raise ValueError(f"--num-devices {D} but only {jax.device_count()} device(s) visible")
+    D = parallel.check_devices(args.num_devices)
     dev = parallel.devices(D)
     B = args.batch_size // D  # this device's share of the batch (all of it on one device)
 
@@ -801,10 +773,8 @@ def make_learner(args: Args, env) -> Learner:
 
         o_mean, o_std = policy.apply(policy_params, s)
         mpo, stats = mpo_loss(duals, o_mean, o_std, t_mean, t_std, sampled, q_improve, args)
-        stats.update(
-            {"losses/critic_loss": critic_loss, "critic/q_mean": jnp.mean(q), "critic/target_mean": jnp.mean(g)}
-        )
-        stats["critic/retrace_c_mean"] = jnp.mean(c)
+        stats.update({"losses/critic_loss": critic_loss, "critic/q_mean": jnp.mean(q)})
+        stats.update({"critic/target_mean": jnp.mean(g), "critic/retrace_c_mean": jnp.mean(c)})
         return mpo + critic_loss, stats
 
     grad_fn = jax.grad(policy_losses, argnums=(0, 1, 2), has_aux=True)
@@ -922,15 +892,8 @@ def validate_args(args: Args) -> None:
         )
     if args.episode_length is not None and args.episode_length <= 0:
         raise ValueError(f"--episode-length must be positive, got {args.episode_length}")
-    d = parallel.num_devices(args.num_devices)
-    for name in ["num_envs", "batch_size", "model_replay_size", "policy_replay_size"]:
-        if getattr(args, name) % d:
-            raise ValueError(
-                f"{common.flag(name)} {getattr(args, name)} is not divisible by --num-devices {d}: every device "
-                "holds an equal share"
-            )
-    if d > jax.device_count():
-        raise ValueError(f"--num-devices {d} but only {jax.device_count()} device(s) visible")
+    split = ("num_envs", "batch_size", "model_replay_size", "policy_replay_size")
+    d = parallel.check_devices(args.num_devices, {common.flag(name): getattr(args, name) for name in split})
     if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
         raise ValueError(
             "--track logs one W&B run per process: use --num-seeds 1 with --track "
@@ -1125,11 +1088,6 @@ def train(args: Args, progress: bool = True) -> str:
     return run_dirs[0]
 
 
-# A run small enough to watch on a CPU; JACO at 32 envs, below the size that hangs (docs/troubleshooting.md).
-QUICK_LOOK = dict(num_envs=64, total_episodes=2000, model_replay_size=4096, policy_replay_size=4096)
-QUICK_LOOK_ENVS = {"jaco": 32}
-
-
 def cpu_iteration_s(args: Args) -> float:
     """What an iteration of `args` takes on 2 CPU cores (`common.cpu_iteration_s`)."""
     k_model, k_policy = learner_steps(args)
@@ -1138,18 +1096,10 @@ def cpu_iteration_s(args: Args) -> float:
 
 
 def cpu_expectation(args: Args, episode_length: int, iterations_done: int = 0, episodes_done: int = 0) -> str:
-    """Two lines, printed before compiling on a CPU: what an iteration and the rest of the run will
-    take (`cpu_iteration_s`), and the flags of a quick look (`common.cpu_expectation`)."""
-    quick = {**QUICK_LOOK, "num_envs": QUICK_LOOK_ENVS.get(args.env, QUICK_LOOK["num_envs"])}
-    hang = args.env == "jaco" and args.num_envs > 64
-    return common.cpu_expectation(
-        f"selmo_mjx.py --env {args.env}",
-        iterations_left(args, episode_length, episodes_done, iterations_done),
-        quick,
-        "; JACO above 64 envs has hung on 2 cores (docs/troubleshooting.md)" if hang else "",
-        iteration_s=cpu_iteration_s(args),
-        quick_iteration_s=cpu_iteration_s(Args(env=args.env, **quick)),
-    )
+    """The two lines printed before compiling on a CPU (`common.cpu_expectation`)."""
+    left = iterations_left(args, episode_length, episodes_done, iterations_done)
+    quick_s = cpu_iteration_s(Args(env=args.env, **common.quick_look(args.env)))
+    return common.cpu_expectation("selmo_mjx.py", args.env, args.num_envs, left, cpu_iteration_s(args), quick_s)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
