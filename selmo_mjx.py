@@ -894,18 +894,12 @@ def validate_args(args: Args) -> None:
         raise ValueError(f"--episode-length must be positive, got {args.episode_length}")
     split = ("num_envs", "batch_size", "model_replay_size", "policy_replay_size")
     d = parallel.check_devices(args.num_devices, {common.flag(name): getattr(args, name) for name in split})
-    if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
-        raise ValueError(
-            "--track logs one W&B run per process: use --num-seeds 1 with --track "
-            "(TensorBoard gets every seed's logs either way)"
-        )
+    common.check_track(args)
     if args.num_seeds > 1 and d > 1:
         raise ValueError(
             f"--num-seeds {args.num_seeds} runs its seeds on one device; pass --num-devices 1 "
             "(or one seed per process with --num-devices)"
         )
-    if args.track:
-        common.require_wandb()
 
 
 # Fields of `Args` that do not change the compiled computation (logging, saving, run length).
@@ -923,25 +917,12 @@ def get_learner(args: Args):
     return _get_learner(dataclasses.replace(args, num_devices=parallel.num_devices(args.num_devices)))
 
 
-@functools.lru_cache(maxsize=None)
-def mean_policy_fn(low: tuple, high: tuple):
-    """policy_fn(params, obs) of `common.evaluate_policies` for snapshots normalised with (low, high):
-    one function per bounds, so that its compiled evaluator (a static jit argument) is reused."""
-    bounds = (jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32))
-    return lambda params, obs: policy_mean(params, obs, bounds)
-
-
-def bounds_key(obs_bounds) -> tuple:
-    """`obs_bounds` as the (low, high) tuples of floats that `mean_policy_fn` is cached on."""
-    return tuple(tuple(map(float, b)) for b in obs_bounds)
-
-
 def evaluate_run(run_dir: str, args: Args) -> dict:
     """Evaluate a run's whole bank into run_dir: timeline.csv/png, behaviour.csv, behaviour_map.png, videos."""
     bank = common.load_bank(os.path.join(run_dir, "bank"))
     saved = common.config_args(Args, bank.config, os.path.join(run_dir, "bank"), "selmo_mjx.py")
     env, _ = get_learner(dataclasses.replace(saved, num_devices=0))  # the training run's env: its evaluator is reused
-    policy_fn = mean_policy_fn(*bounds_key(bank.obs_bounds))
+    policy_fn = common.mean_policy_fn(policy_mean, bank.obs_bounds)
     key, chunk, threshold = jax.random.PRNGKey(saved.seed), args.eval_snapshot_chunk, args.behaviour_novelty_threshold
     title = f"SelMo {bank.env}"
     results = common.evaluate_bank(run_dir, env, bank, policy_fn, key, args.eval_rollouts, chunk, title, threshold)
@@ -1019,7 +1000,7 @@ def train(args: Args, progress: bool = True) -> str:
             host["last_snapshot_episodes"] = host["episodes"]
             if args.eval_every_snapshots and (host["bank_count"] - 1) % args.eval_every_snapshots == 0:
                 # One snapshot per job: one compiled evaluator for the whole run.
-                policy_fn = mean_policy_fn(*bounds_key(env.observation_bounds))
+                policy_fn = common.mean_policy_fn(policy_mean, env.observation_bounds)
                 res = common.evaluate_policies(env, policy_fn, params, keys[i], args.eval_rollouts, snapshot_chunk=1)
                 scalars = {f"timeline/{t}_return": res[f"{t}_mean"][0] for t in env.task_names}
                 run.add_scalars(i, {**scalars, "timeline/episode_length": res["length_mean"][0]}, host["episodes"])
@@ -1050,11 +1031,8 @@ def train(args: Args, progress: bool = True) -> str:
             dt = time.time() - t_start
             for i, host in enumerate(hosts):
                 metrics = all_metrics if S == 1 else {k: v[i] for k, v in all_metrics.items()}
-                host["iteration"] += 1
+                it, _ = common.count_iteration(host, args.num_envs * args.traj_len, dt)
                 host["episodes"] += int(round(float(metrics["charts/episodes_this_iter"])))
-                host["env_steps"] += args.num_envs * args.traj_len
-                host["wall_time"] += dt
-                it = host["iteration"]
                 metrics.update({"charts/episodes": host["episodes"], "charts/env_steps": host["env_steps"]})
                 run.add_scalars(i, metrics, it)
                 every = args.snapshot_every_episodes

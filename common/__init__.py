@@ -67,6 +67,7 @@ from common.cli import (
     CONFIG_JSON,
     CONFIG_VERSION,
     check_flags,
+    check_track,
     check_run_root,
     check_seeds_and_replay,
     config_args,
@@ -92,6 +93,7 @@ from common.evaluate import (
     evaluate_policies,
     evaluate_seeds,
     log_learning_curves,
+    mean_policy_fn,
     rollout,
     take_snapshot,
 )

@@ -263,8 +263,8 @@ def curve_state(args: Any, state: Any, script: str, step: int | None, eval_salt:
 
 
 def count_iteration(host: dict, steps: int, seconds: float) -> tuple[int, int]:
-    """Counts in a learning-curve run's `host` (`curve_state`) an iteration of `steps` env steps per
-    seed that took `seconds`; returns the iteration and env steps it reached."""
+    """Counts in a run's `host` counters an iteration of `steps` env steps per seed that took
+    `seconds`; returns the iteration and env steps it reached."""
     host["iteration"] += 1
     host["env_steps"] += steps
     host["wall_time"] += seconds

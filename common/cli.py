@@ -255,6 +255,11 @@ def check_seeds_and_replay(args: Any) -> None:
             f"--batch-size {args.batch_size} and --num-envs {args.num_envs} must not exceed "
             f"--replay-size {args.replay_size}"
         )
+    check_track(args)
+
+
+def check_track(args: Any) -> None:
+    """--track logs one run per process, and only where W&B is installed."""
     if args.track and args.num_seeds > 1:  # W&B's TensorBoard sync follows one run per process
         raise ValueError(
             "--track logs one W&B run per process: use --num-seeds 1 with --track "

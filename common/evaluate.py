@@ -17,6 +17,7 @@ replays one episode of one snapshot (for videos).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import sys
 import time
@@ -65,6 +66,19 @@ class BankEvalArgs:
 
 BANK_EVAL_FLAGS = tuple(f.name for f in dataclasses.fields(BankEvalArgs))
 """They change what is evaluated or filmed, never the training computation."""
+
+
+@functools.lru_cache(maxsize=None)
+def _mean_policy_fn(policy_mean: Callable, low: tuple, high: tuple) -> Callable:
+    bounds = (jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32))
+    return lambda params, obs: policy_mean(params, obs, bounds)
+
+
+def mean_policy_fn(policy_mean: Callable, obs_bounds: Any) -> Callable:
+    """policy_fn(params, obs) of `evaluate_policies` for snapshots that `policy_mean(params, obs,
+    bounds)` runs, normalised with `obs_bounds`: one function per bounds, so that its compiled
+    evaluator (a static jit argument) is reused."""
+    return _mean_policy_fn(policy_mean, *(tuple(map(float, b)) for b in obs_bounds))
 
 
 def take_snapshot(stacked_params: Any, index: int) -> Any:

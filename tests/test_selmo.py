@@ -580,7 +580,7 @@ def test_smoke_run_resume_equivalence_and_bad_checkpoint(tiny, runs):
     episodes, results = common.read_timeline_csv(os.path.join(full, common.TIMELINE_CSV))
     np.testing.assert_array_equal(episodes, bank.episodes)
     second = jax.tree.map(lambda x: x[1:2], bank.params)  # snapshot 1 alone, same protocol
-    policy_fn = S.mean_policy_fn(*S.bounds_key(bank.obs_bounds))
+    policy_fn = common.mean_policy_fn(S.policy_mean, bank.obs_bounds)
     alone = common.evaluate_policies(env, policy_fn, second, jax.random.PRNGKey(args.seed), 2, snapshot_chunk=1)
     for t in env.task_names:
         assert results[f"{t}_mean"].shape == (len(bank),)
