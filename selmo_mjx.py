@@ -1092,9 +1092,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         if args.evaluate is None:
             return train(args)
         unused = [f.name for f in dataclasses.fields(Args) if f.name not in EVAL_FLAGS]
-        with common.flags_as_given():
-            for line in common.ignored_flags(args, unused, "--evaluate evaluates the bank with the run's own config"):
-                print(f"selmo_mjx.py: {line}", file=sys.stderr)
+        why = "--evaluate evaluates the bank with the run's own config"
+        common.print_ignored("selmo_mjx.py", lambda: common.ignored_flags(args, unused, why))
         validate_args(args)
         evaluate_run(args.evaluate, args)
 

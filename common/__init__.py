@@ -74,7 +74,7 @@ from common.cli import (
     parse_env_config,
     flag,
     flag_text,
-    flags_as_given,
+    print_ignored,
     ignored_flags,
     learning_starts_note,
     parse_args,

@@ -18,7 +18,7 @@ import dataclasses
 import json
 import os
 import sys
-from typing import Any, Iterable, Literal, Mapping, Sequence
+from typing import Any, Callable, Iterable, Literal, Mapping, Sequence
 
 import tyro
 
@@ -67,6 +67,13 @@ def flags_as_given():
         yield
     finally:
         _given = None
+
+
+def print_ignored(script: str, lines: Callable[[], Iterable[str]]) -> None:
+    """`lines()` (of `ignored_flags`, naming the flags the command line gave) as `SCRIPT: LINE` on stderr."""
+    with flags_as_given():
+        for line in lines():
+            print(f"{script}: {line}", file=sys.stderr)
 
 
 def ignored_flags(args: Any, fields: Iterable[str], why: str) -> list[str]:

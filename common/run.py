@@ -34,7 +34,7 @@ import time
 from typing import Any, Callable, Iterable, Optional, Sequence
 
 from common.checkpoint import checkpoint_to_resume, save_checkpoint
-from common.cli import check_run_root, flags_as_given, parse_env_config, resumed_args, write_run_config
+from common.cli import check_run_root, parse_env_config, print_ignored, resumed_args, write_run_config
 from common.logs import THIRD_PARTY_LOG, quiet_third_party
 from common.stop import MADE_RUN_DIRS, Stopped, stop_notice, stop_on_signals
 
@@ -355,9 +355,7 @@ def start_run(
     else:
         check_run_root(args.run_root)
     validate(args)
-    with flags_as_given():  # the flags of the command line, where `parse_args` read one
-        for line in ignored(args) if step is None else ():
-            print(f"{script}: {line}", file=sys.stderr)
+    print_ignored(script, lambda: ignored(args) if step is None else [])  # a resume's are parse_args's
     return args, step, meta
 
 

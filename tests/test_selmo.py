@@ -798,7 +798,7 @@ def test_a_signal_during_the_compile_stops_before_the_initial_policy_is_saved(
     )
 
 
-def test_flags_a_new_run_does_not_read_are_named():
+def test_flags_a_new_run_does_not_read_are_named(tmp_path, capsys):
     why = "--no-evaluate-at-end skips the end-of-run evaluation"
     assert S.ignored(S.Args(evaluate_at_end=False, capture_video=True, video_best_on=("walk_forward",))) == [
         f"--capture-video is ignored: {why}",
@@ -808,6 +808,11 @@ def test_flags_a_new_run_does_not_read_are_named():
         "--video-at-episodes 0 100 is ignored: they choose what --capture-video films"
     ]
     assert S.ignored(S.Args(capture_video=True, video_at_episodes=(0, 100))) == []
+    with pytest.raises(SystemExit, match="no snapshot bank"):  # --evaluate names training flags too, defaults given
+        S.main(["--evaluate", str(tmp_path / "none"), "--num-envs", "1024", "--eval-rollouts", "2"])
+    assert capsys.readouterr().err.splitlines()[0] == (
+        "selmo_mjx.py: --num-envs 1024 is ignored: --evaluate evaluates the bank with the run's own config"
+    )
 
 
 def test_a_signal_stops_with_a_checkpoint_and_a_kill_after_one_leaves_no_hole(
