@@ -281,32 +281,8 @@ def reward_dim_scale(err_mean, dim_weights, floor: float):
     return m_bar / jnp.maximum(jnp.maximum(err_mean, floor * m_bar), 1e-12)
 
 
-def reward_dim_weights(args: Args, env) -> np.ndarray:
-    """[state_dim] 0/1: the dimensions whose error the curiosity reward counts (--reward-exclude)."""
-    unknown = sorted(set(args.reward_exclude) - set(env.obs_slices))
-    if unknown:
-        raise ValueError(
-            f"--reward-exclude {' '.join(unknown)}: not an observation group of {args.env}; "
-            f"groups: {' '.join(env.obs_slices)}"
-        )
-    w = np.ones(env.observation_size, np.float32)
-    for name in args.reward_exclude:
-        w[env.obs_slices[name]] = 0.0
-    if not w.any():
-        raise ValueError("--reward-exclude leaves no observation dimension for the curiosity reward")
-    return w
-
-
-def group_matrix(obs_slices: dict, state_dim: int) -> np.ndarray:
-    """[state_dim, groups] 0/1: which observation group (env.obs_slices, in order) holds each dimension."""
-    g = np.zeros((state_dim, len(obs_slices)), np.float32)
-    for j, sl in enumerate(obs_slices.values()):
-        g[sl, j] = 1.0
-    return g
-
-
 def curiosity_group_stats(sq_err, groups, eta_r: float, mean_over_dims: bool, dim_weights):
-    """Diagnostics: (err [G], reward_without [G]) of sq_err [..., D] and groups [D, G] (`group_matrix`),
+    """Diagnostics: (err [G], reward_without [G]) of sq_err [..., D] and groups [D, G] (`obs_group_matrix`),
     each group's summed squared error averaged over the batch, and the mean reward without that group."""
     err = jnp.mean(sq_err.reshape(-1, sq_err.shape[-1]), axis=0) @ groups
     without = dim_weights[:, None] * (1.0 - groups)  # [D, G]: the reward's dimensions minus group g
@@ -611,8 +587,8 @@ def make_learner(args: Args, env) -> Learner:
     policy, critic, world_model = make_networks(args, obs_size, act_size)
     model_tx, policy_tx, critic_tx, dual_tx = make_optimizers(args)
     norm = lambda o: normalize_obs(o, low, high)  # noqa: E731
-    reward_weights = jnp.asarray(reward_dim_weights(args, env))
-    groups = jnp.asarray(group_matrix(env.obs_slices, obs_size))
+    reward_weights = jnp.asarray(env.obs_group_mask(args.reward_exclude, "--reward-exclude"))
+    groups = jnp.asarray(env.obs_group_matrix())
 
     def init(key) -> TrainState:
         k_env, k_m, k_p, k_c, key = jax.random.split(key, 5)

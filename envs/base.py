@@ -97,6 +97,27 @@ class MjxEnv(Env):
     def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
+    def obs_group_mask(self, exclude: Sequence[str], flag: str) -> np.ndarray:
+        """[observation_size] 0/1: the dimensions outside the groups `exclude` (names in `obs_slices`);
+        a one-line ValueError that names `flag` for an unknown group or when nothing is left."""
+        unknown = sorted(set(exclude) - set(self.obs_slices))
+        if unknown:
+            name, groups = type(self).__name__.lower(), " ".join(self.obs_slices)
+            raise ValueError(f"{flag} {' '.join(unknown)}: not an observation group of {name}; groups: {groups}")
+        mask = np.ones(self.observation_size, np.float32)
+        for name in exclude:
+            mask[self.obs_slices[name]] = 0.0
+        if not mask.any():
+            raise ValueError(f"{flag} leaves no observation dimension")
+        return mask
+
+    def obs_group_matrix(self) -> np.ndarray:
+        """[observation_size, groups] 0/1: which group of `obs_slices` (in order) holds each dimension."""
+        g = np.zeros((self.observation_size, len(self.obs_slices)), np.float32)
+        for j, sl in enumerate(self.obs_slices.values()):
+            g[sl, j] = 1.0
+        return g
+
     behaviour_feature_names: tuple[str, ...] = ()
 
     def behaviour_features(self, state: State) -> jax.Array:

@@ -26,6 +26,7 @@ import pytest
 import common
 from benchmarks.tb_scalars import read_scalars
 import selmo_mjx as S
+from envs import MjxEnv
 from same_seed import assert_same_seed
 from stop_signal import signal_in_iteration_3
 
@@ -264,8 +265,13 @@ def test_curiosity_reward_by_hand():
 
 
 def test_curiosity_group_shares_sum_to_one_and_follow_a_planted_error():
-    slices = {"a": slice(0, 2), "b": slice(2, 5), "c": slice(5, 6)}
-    groups = jnp.asarray(S.group_matrix(slices, 6))
+    # An env of three observation groups: the group matrix and --reward-exclude's mask of its contract.
+    env = types.SimpleNamespace(obs_slices={"a": slice(0, 2), "b": slice(2, 5), "c": slice(5, 6)}, observation_size=6)
+    groups = jnp.asarray(MjxEnv.obs_group_matrix(env))
+    np.testing.assert_array_equal(groups.sum(0), [2, 3, 1])
+    np.testing.assert_array_equal(MjxEnv.obs_group_mask(env, ["b"], "--x"), [1, 1, 0, 0, 0, 1])
+    with pytest.raises(ValueError, match="--x leaves no observation dimension"):
+        MjxEnv.obs_group_mask(env, ["a", "b", "c"], "--x")
     rng = np.random.default_rng(0)
     base = rng.uniform(0, 0.01, (4, 10, 6)).astype(np.float32)  # [B, T, D] squared errors
     ones = jnp.ones(6)
