@@ -792,7 +792,7 @@ def validate_args(args: Args) -> None:
         positive=(
             "num_seeds num_envs total_env_steps traj_len replay_size batch_size max_samples_per_traj num_action_samples "
             "target_update_period eval_every eval_rollouts samples_per_insert policy_lr critic_lr dual_lr epsilon "
-            "epsilon_mean epsilon_stddev epsilon_categorical policy_init_scale"
+            "epsilon_mean epsilon_stddev epsilon_categorical policy_init_scale episode_length"
         ).split(),
         non_negative=["checkpoint_every", "checkpoint_every_s"],
         unit_interval=["discount", "retrace_lambda"],

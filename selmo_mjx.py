@@ -851,23 +851,14 @@ def validate_args(args: Args) -> None:
         args,
         positive="num_envs traj_len model_replay_size policy_replay_size n_max m_max batch_size total_episodes "
         "num_action_samples target_update_period snapshot_every_episodes eval_rollouts samples_per_insert model_lr "
-        "policy_lr critic_lr dual_lr eta_r epsilon epsilon_mean epsilon_stddev policy_init_scale num_seeds".split(),
+        "policy_lr critic_lr dual_lr eta_r epsilon epsilon_mean epsilon_stddev policy_init_scale num_seeds "
+        "episode_length".split(),
         non_negative="max_iterations checkpoint_every checkpoint_every_s stop_after_s eval_snapshot_chunk "
         "eval_every_snapshots policy_steps_ratio behaviour_novelty_threshold num_devices".split(),
         unit_interval=["discount", "retrace_lambda"],
     )
-    if args.batch_size > min(args.model_replay_size, args.policy_replay_size):
-        raise ValueError(
-            f"--batch-size {args.batch_size} exceeds a replay size "
-            f"({args.model_replay_size}, {args.policy_replay_size})"
-        )
-    if args.num_envs > args.model_replay_size:
-        raise ValueError(
-            f"--num-envs {args.num_envs} exceeds --model-replay-size {args.model_replay_size}: "
-            "one collect must fit into D_M"
-        )
-    if args.episode_length is not None and args.episode_length <= 0:
-        raise ValueError(f"--episode-length must be positive, got {args.episode_length}")
+    common.check_fits(args, "model_replay_size", "batch_size", "num_envs")
+    common.check_fits(args, "policy_replay_size", "batch_size")
     split = ("num_envs", "batch_size", "model_replay_size", "policy_replay_size")
     d = parallel.check_devices(args.num_devices, {common.flag(name): getattr(args, name) for name in split})
     common.check_track(args)
@@ -898,13 +889,8 @@ def evaluate_run(run_dir: str, args: Args) -> dict:
     bank = common.load_bank(os.path.join(run_dir, "bank"))
     saved = common.config_args(Args, bank.config, os.path.join(run_dir, "bank"), "selmo_mjx.py")
     env, _ = get_learner(dataclasses.replace(saved, num_devices=0))  # the training run's env: its evaluator is reused
-    policy_fn = common.mean_policy_fn(policy_mean, bank.obs_bounds)
-    key, chunk, threshold = jax.random.PRNGKey(saved.seed), args.eval_snapshot_chunk, args.behaviour_novelty_threshold
-    title = f"SelMo {bank.env}"
-    results = common.evaluate_bank(run_dir, env, bank, policy_fn, key, args.eval_rollouts, chunk, title, threshold)
-    if args.capture_video:
-        common.write_snapshot_videos(run_dir, env, bank, results, policy_fn, args.video_at_episodes, args.video_best_on)
-    return results
+    policy_fn, key = common.mean_policy_fn(policy_mean, bank.obs_bounds), jax.random.PRNGKey(saved.seed)
+    return common.evaluate_and_film(run_dir, env, bank, policy_fn, key, args, f"SelMo {bank.env}")
 
 
 def iterations_left(args: Args, episode_length: int, episodes: int, iterations: int) -> int:
@@ -924,11 +910,9 @@ def ignored(args: Args) -> list[str]:
 
 
 def train(args: Args, progress: bool = True) -> str:
-    """Run (or resume) a SelMo experiment; returns the (first seed's) run directory. A resume takes
-    the run's config.json but for the RESUMABLE flags given (`parse_args`). With --num-seeds S the
-    seeds run side by side, one run directory, bank and checkpoint each, until every seed has reached
-    --total-episodes; each directory resumes as a one-seed run. SIGINT or SIGTERM stops the run after
-    the iteration in flight, with a checkpoint, and raises common.Stopped."""
+    """Run (or resume) a SelMo experiment; returns the (first seed's) run directory. --num-seeds S runs
+    side by side, one run directory, bank and checkpoint each, until every seed reaches --total-episodes;
+    each resumes as a one-seed run. A stop signal checkpoints after this iteration and raises common.Stopped."""
     args, step, meta = common.start_run(args, "selmo_mjx.py", RESUMABLE, validate_args, ignored)
     resuming = step is not None
     if resuming:
@@ -950,10 +934,9 @@ def train(args: Args, progress: bool = True) -> str:
         common.bank_truncate(banks[0], hosts[0]["bank_count"])  # drop snapshots taken after that checkpoint
         common.write_run_config(args.resume, args)  # with the flags this resume changed, for the next one
     else:
+        version = common.code_version(__file__)
         for path, a in zip(banks, seed_args):
-            common.bank_create(
-                path, args.env, env.observation_bounds, common.run_config(a), common.code_version(__file__)
-            )
+            common.bank_create(path, args.env, env.observation_bounds, common.run_config(a), version)
 
     with common.session(seed_args, run_dirs, "selmo_mjx.py", resuming, progress) as run:
         # What an iteration takes, for eta_max and a stop signal's line: on a CPU the estimate until an
@@ -969,17 +952,16 @@ def train(args: Args, progress: bool = True) -> str:
         what = f"one iteration ({size if S == 1 else f'{S} seeds, each {size}'})"
         iteration_fn = run.compiled(learner.iteration, ts, step=hosts[0]["iteration"], what=what)
 
+        policy_fn = common.mean_policy_fn(policy_mean, env.observation_bounds)
+
         def snapshot(ts, i):
             host = hosts[i]
             params = jax.tree.map(lambda x: np.asarray(x)[None], jax.device_get(one_seed(ts, i).policy_params))
             host["bank_count"] = common.bank_append(banks[i], params, [host["episodes"]], [host["wall_time"]])
             host["last_snapshot_episodes"] = host["episodes"]
             if args.eval_every_snapshots and (host["bank_count"] - 1) % args.eval_every_snapshots == 0:
-                # One snapshot per job: one compiled evaluator for the whole run.
-                policy_fn = common.mean_policy_fn(policy_mean, env.observation_bounds)
-                res = common.evaluate_policies(env, policy_fn, params, keys[i], args.eval_rollouts, snapshot_chunk=1)
-                scalars = {f"timeline/{t}_return": res[f"{t}_mean"][0] for t in env.task_names}
-                run.add_scalars(i, {**scalars, "timeline/episode_length": res["length_mean"][0]}, host["episodes"])
+                scalars = common.timeline_scalars(env, policy_fn, params, keys[i], args.eval_rollouts)
+                run.add_scalars(i, scalars, host["episodes"])
 
         def episodes_done() -> int:  # the bar's count: every seed's episodes, each up to --total-episodes
             return sum(min(h["episodes"], args.total_episodes) for h in hosts)
@@ -1024,14 +1006,12 @@ def train(args: Args, progress: bool = True) -> str:
                 learning = [learning[0] + dt, learning[1] + 1]
             run.iteration_s = learning[0] / learning[1] if learning[1] else estimate or dt
             left = iterations_left(args, env.episode_length, min(h["episodes"] for h in hosts), it)
-            first = all_metrics if S == 1 else {k: v[0] for k, v in all_metrics.items()}
-            bar.set_postfix(
-                it=it,
-                ep_len=f"{float(first['charts/episode_length']):.0f}",
-                r_cur=f"{float(first['curiosity/reward_mean']):.3f}",
-                sps=f"{S * args.num_envs * args.traj_len / dt:.0f}",
-                ups=f"{updates['model_updates'] / dt:.0f}+{updates['policy_updates'] / dt:.0f}",
-                eta_max=bar.format_interval(left * run.iteration_s),
+            seed0 = {k: float(np.ravel(v)[0]) for k, v in all_metrics.items()}  # the bar's metrics are seed 0's
+            ups = f"{updates['model_updates'] / dt:.0f}+{updates['policy_updates'] / dt:.0f}"
+            sps, eta = S * args.num_envs * args.traj_len / dt, bar.format_interval(left * run.iteration_s)
+            bar.set_postfix_str(
+                f"it={it}, ep_len={seed0['charts/episode_length']:.0f}, r_cur={seed0['curiosity/reward_mean']:.3f}, "
+                f"sps={sps:.0f}, ups={ups}, eta_max={eta}"
             )
         if it != start_iteration or not resuming:
             run.checkpoint(it, ((one_seed(ts, i), hosts[i]) for i in range(S)))

@@ -66,6 +66,7 @@ from common.checkpoint import (
 from common.cli import (
     CONFIG_JSON,
     CONFIG_VERSION,
+    check_fits,
     check_flags,
     check_track,
     check_run_root,
@@ -96,6 +97,7 @@ from common.evaluate import (
     mean_policy_fn,
     rollout,
     take_snapshot,
+    timeline_scalars,
 )
 from common.io import (
     BEHAVIOUR_CSV,
@@ -166,6 +168,7 @@ from common.stop import (
 )
 from common.skills import PHASE_IGNORES, Skills, load_skills, phase_ignored, phase_interval, stack_skills
 from common.video import (
+    evaluate_and_film,
     montage,
     offscreen_gl_problem,
     prepare_capture,

@@ -28,15 +28,26 @@ from common.io import atomic_write_text
 def check_flags(
     args: Any, positive: Sequence[str] = (), non_negative: Sequence[str] = (), unit_interval: Sequence[str] = ()
 ) -> None:
-    """A one-line ValueError naming the first flag of `args` outside its range."""
+    """A one-line ValueError naming the first flag of `args` outside its range (None: unset, not checked)."""
     for names, ok, what in (
         (positive, lambda v: v > 0, "be positive"),
         (non_negative, lambda v: v >= 0, "be >= 0"),
         (unit_interval, lambda v: 0 <= v <= 1, "lie in [0, 1]"),
     ):
         for name in names:
-            if not ok(getattr(args, name)):
+            if getattr(args, name) is not None and not ok(getattr(args, name)):
                 raise ValueError(f"--{name.replace('_', '-')} must {what}, got {getattr(args, name)}")
+
+
+def check_fits(args: Any, large: str, *smalls: str) -> None:
+    """A one-line ValueError for the first field of `smalls` of `args` that exceeds field `large` (a batch,
+    or the trajectories of one collect, and the replay they come from or go into)."""
+    for small in smalls:
+        if getattr(args, small) > getattr(args, large):
+            raise ValueError(
+                f"{flag(small)} {getattr(args, small)} exceeds {flag(large)} {getattr(args, large)}: "
+                "lower the one or raise the other"
+            )
 
 
 def flag(field: str) -> str:
@@ -257,11 +268,7 @@ def parse_args(cls: type, argv: Sequence[str] | None, script: str, resumable: Se
 
 def check_seeds_and_replay(args: Any) -> None:
     """The checks rhpo_mjx and sacx_mjx share (their Args name these fields alike)."""
-    if args.batch_size > args.replay_size or args.num_envs > args.replay_size:
-        raise ValueError(
-            f"--batch-size {args.batch_size} and --num-envs {args.num_envs} must not exceed "
-            f"--replay-size {args.replay_size}"
-        )
+    check_fits(args, "replay_size", "batch_size", "num_envs")
     check_track(args)
 
 

@@ -2,6 +2,7 @@
 
     evaluate_policies(env, policy_fn, stacked_params, key, num_rollouts) -> results
     evaluate_bank(run_dir, env, bank, policy_fn, key, num_rollouts)     a bank's timeline and map
+    timeline_scalars(env, policy_fn, params, key, num_rollouts)        one snapshot in training
     log_learning_curves(run_dirs, writers, rows, results, ...)          one evaluation in training
 
 Every snapshot runs `num_rollouts` episodes of its policy mean from the same reset states (rollout
@@ -250,6 +251,14 @@ def evaluate_policies(
     results["lengths"] = lengths
     results["behaviour"] = _behaviour_descriptors(features0, f_sum, f_sq, lengths)
     return results
+
+
+def timeline_scalars(env, policy_fn: Callable, params: Any, key: jax.Array, num_rollouts: int) -> dict[str, float]:
+    """TensorBoard's `timeline/` scalars of one snapshot (`params` stacked, of size 1) during training:
+    each task's mean return and the mean episode length. One snapshot a job: one compiled evaluator."""
+    res = evaluate_policies(env, policy_fn, params, key, num_rollouts, snapshot_chunk=1)
+    scalars = {f"timeline/{t}_return": float(res[f"{t}_mean"][0]) for t in env.task_names}
+    return {**scalars, "timeline/episode_length": float(res["length_mean"][0])}
 
 
 @jit_at_first_call(static_argnums=(0, 1))

@@ -2,6 +2,7 @@
 
     write_snapshot_videos(run_dir, env, bank, results, policy_fn)   run_dir/videos: the chosen
         snapshots (`select_snapshots`: by episode, or the best on a task) and a labelled montage
+    evaluate_and_film(run_dir, env, bank, policy_fn, key, args, title)   `evaluate_bank`, then those videos
     rollout_frames(env, policy_fn, params, key) -> frames    `common.evaluate.rollout`, rendered
     write_video(path, frames) / montage(frame_lists, labels)
 
@@ -24,7 +25,7 @@ import numpy as np
 
 from common._lazy import jax
 from common.bank import Bank
-from common.evaluate import episode_end, rollout, take_snapshot
+from common.evaluate import episode_end, evaluate_bank, rollout, take_snapshot
 from common.io import atomic_replace
 
 
@@ -271,6 +272,16 @@ def write_snapshot_videos(
         paths.append(path)
         print(f"video: {path}")
     return paths
+
+
+def evaluate_and_film(run_dir: str, env, bank: Bank, policy_fn: Callable, key, args, title: str) -> dict:
+    """A run's whole-bank evaluation with a script's flags (`BankEvalArgs` and --eval-rollouts):
+    `evaluate_bank`, then with --capture-video the videos (`write_snapshot_videos`). Returns the results."""
+    chunk, threshold = args.eval_snapshot_chunk, args.behaviour_novelty_threshold
+    results = evaluate_bank(run_dir, env, bank, policy_fn, key, args.eval_rollouts, chunk, title, threshold)
+    if args.capture_video:
+        write_snapshot_videos(run_dir, env, bank, results, policy_fn, args.video_at_episodes, args.video_best_on)
+    return results
 
 
 def prepare_capture(capture_video: bool) -> None:

@@ -1040,6 +1040,11 @@ def test_bad_input_is_one_clear_line(tmp_path):
         S.validate_args(S.Args(num_envs=-4))
     with pytest.raises(ValueError, match="exceeds --model-replay-size"):
         S.validate_args(S.Args(num_envs=128, model_replay_size=64))
+    with pytest.raises(ValueError, match="^--batch-size 128 exceeds --policy-replay-size 64: lower the one or raise"):
+        S.validate_args(S.Args(batch_size=128, policy_replay_size=64))
+    with pytest.raises(ValueError, match="--episode-length must be positive, got -1"):
+        S.validate_args(S.Args(episode_length=-1))
+    S.validate_args(S.Args(episode_length=None))  # unset: the env's own
     with pytest.raises(ValueError, match="--num-envs 6 is not divisible by --num-devices 4"):
         S.validate_args(S.Args(num_envs=6, num_devices=4))
     with pytest.raises(ValueError, match="--batch-size 6 is not divisible by --num-devices 4"):
