@@ -594,8 +594,7 @@ def make_learner(args: Args, env) -> Learner:
         k_env, k_m, k_p, k_c, key = jax.random.split(key, 5)
         env_state = train_env.reset(jax.random.split(k_env, N))
         if args.stagger_episodes:
-            offsets = jax.random.randint(jax.random.fold_in(k_env, 1), (N,), 0, max(env.episode_length // T, 1))
-            steps = offsets * T
+            steps = jax.random.randint(jax.random.fold_in(k_env, 1), (N,), 0, max(env.episode_length // T, 1)) * T
             env_state = env_state.replace(info={**env_state.info, "steps": steps.astype(env_state.info["steps"].dtype)})
         o, a = jnp.zeros((obs_size,)), jnp.zeros((act_size,))
         model_params = world_model.init(k_m, o, a)
@@ -832,11 +831,6 @@ def make_learner(args: Args, env) -> Learner:
     return Learner(layer.init, layer.iteration, *fns, D, layer.sharding, layer.distribute)
 
 
-def seed_state(ts: TrainState, i: int) -> TrainState:
-    """Seed i's TrainState of a --num-seeds run: the state a one-seed run of that seed would hold."""
-    return jax.tree.map(lambda x: x[i], ts)
-
-
 # Split over devices along their leading axis (`common.parallel`); the other fields are replicated.
 # Each device runs N/D actors, holds 1/D of each replay and samples B/D items per step; the averaged
 # gradients are one step on the concatenated batch (every loss is a mean over it). An update runs
@@ -860,13 +854,8 @@ def validate_args(args: Args) -> None:
     common.check_fits(args, "model_replay_size", "batch_size", "num_envs")
     common.check_fits(args, "policy_replay_size", "batch_size")
     split = ("num_envs", "batch_size", "model_replay_size", "policy_replay_size")
-    d = parallel.check_devices(args.num_devices, {common.flag(name): getattr(args, name) for name in split})
+    parallel.check_devices(args.num_devices, {common.flag(name): getattr(args, name) for name in split}, args.num_seeds)
     common.check_track(args)
-    if args.num_seeds > 1 and d > 1:
-        raise ValueError(
-            f"--num-seeds {args.num_seeds} runs its seeds on one device; pass --num-devices 1 "
-            "(or one seed per process with --num-devices)"
-        )
 
 
 # Fields of `Args` that do not change the compiled computation (logging, saving, run length).
@@ -894,8 +883,7 @@ def evaluate_run(run_dir: str, args: Args) -> dict:
 
 
 def iterations_left(args: Args, episode_length: int, episodes: int, iterations: int) -> int:
-    """Iterations to --total-episodes (or --max-iterations) from `episodes` and `iterations`, once
-    episodes are full length: tqdm's own ETA assumes this iteration's count, far too many while OP3 falls."""
+    """Iterations to --total-episodes (or --max-iterations) once episodes are full length (tqdm's ETA assumes this iteration's)."""
     left = math.ceil(max(args.total_episodes - episodes, 0) * episode_length / (args.num_envs * args.traj_len))
     return min(left, max(args.max_iterations - iterations, 0)) if args.max_iterations else left
 
@@ -923,7 +911,8 @@ def train(args: Args, progress: bool = True) -> str:
     S, seed_args = args.num_seeds, common.per_seed(args)  # each seed as a run of its own: config, bank
     run_dirs = [args.resume] if resuming else common.new_run_dirs(args, seed_args)
     banks = [os.path.join(d, "bank") for d in run_dirs]
-    one_seed = (lambda ts, i: ts) if S == 1 else seed_state  # noqa: E731
+    # Seed i's TrainState as a one-seed run of that seed holds it (what its checkpoint and bank take).
+    one_seed = (lambda ts, i: ts) if S == 1 else (lambda ts, i: jax.tree.map(lambda x: x[i], ts))  # noqa: E731
     # Committed to the device(s) like a restored state, so a resumed run hits the same compiled code.
     keys = [jax.random.PRNGKey(a.seed) for a in seed_args]
     ts = jax.device_put(learner.init(keys[0] if S == 1 else jnp.stack(keys)), learner.sharding)
@@ -979,7 +968,7 @@ def train(args: Args, progress: bool = True) -> str:
             for i in range(S):
                 snapshot(ts, i)  # the initial policy: episode 0 of every emergence timeline
         t_invocation, start_iteration = time.time(), hosts[0]["iteration"]
-        it, learning = start_iteration, [0.0, 0]  # seconds and count of iterations that ran the learner
+        it, learned_s = start_iteration, []  # the seconds of the iterations that ran the learner
         bar.set_postfix_str(f"iteration {it + 1} running")
         run.started = True
         while not done():
@@ -1002,9 +991,8 @@ def train(args: Args, progress: bool = True) -> str:
             if run.checkpoint_due(it) and not done():
                 run.checkpoint(it, ((one_seed(ts, i), hosts[i]) for i in range(S)))
             bar.update(episodes_done() - bar.n)
-            if updates["model_updates"]:
-                learning = [learning[0] + dt, learning[1] + 1]
-            run.iteration_s = learning[0] / learning[1] if learning[1] else estimate or dt
+            learned_s += [dt] if updates["model_updates"] else []
+            run.iteration_s = sum(learned_s) / len(learned_s) if learned_s else estimate or dt
             left = iterations_left(args, env.episode_length, min(h["episodes"] for h in hosts), it)
             seed0 = {k: float(np.ravel(v)[0]) for k, v in all_metrics.items()}  # the bar's metrics are seed 0's
             ups = f"{updates['model_updates'] / dt:.0f}+{updates['policy_updates'] / dt:.0f}"

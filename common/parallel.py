@@ -45,10 +45,16 @@ def num_devices(requested: int) -> int:
     return requested or jax.device_count()
 
 
-def check_devices(requested: int, shares: Optional[Mapping[str, int]] = None) -> int:
+def check_devices(requested: int, shares: Optional[Mapping[str, int]] = None, num_seeds: int = 1) -> int:
     """D of `requested` (`num_devices`); a one-line ValueError unless each of `shares` (flag -> size
-    of what every device holds an equal part of) divides by D and D devices are visible."""
+    of what every device holds an equal part of) divides by D, D devices are visible, and D is 1
+    where `num_seeds` seeds run side by side (vmapped on one device)."""
     count = num_devices(requested)
+    if num_seeds > 1 and count > 1:
+        raise ValueError(
+            f"--num-seeds {num_seeds} runs its seeds on one device; pass --num-devices 1 "
+            "(or one seed per process with --num-devices)"
+        )
     for flag, size in (shares or {}).items():
         if size % count:
             raise ValueError(
