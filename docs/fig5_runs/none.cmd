@@ -1,0 +1,1 @@
+none: python3 rhpo_mjx.py --phase none --seed 1 --num-seeds 1 --total-env-steps 4000000 --run-root runs/fig5 --checkpoint-every 0 --checkpoint-every-s 0 
