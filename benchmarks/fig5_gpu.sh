@@ -46,6 +46,7 @@ status() { log_lines; }
 start() {
   local c
   for c in "$@"; do command_for "$c" > /dev/null || exit 2; done
+  mkdir -p "$ROOT" && provenance > "$ROOT/provenance.txt"
   for c in "$@"; do launch "$c" "$(command_for "$c")"; done
 }
 
@@ -66,7 +67,7 @@ pack() {
   g=$(groups)
   # shellcheck disable=SC2086  # one group per word
   [ -z "$g" ] || $PYTHON -m common plot-curves --out "$1/fig5.png" $g || true
-  files=$(cd "$ROOT" && ls -d ./*.log ./*.cmd jaco__*/events.* jaco__*/config.json jaco__*/learning_curve.csv 2>/dev/null || true)
+  files=$(cd "$ROOT" && ls -d ./*.log ./*.cmd provenance.txt jaco__*/events.* jaco__*/config.json jaco__*/learning_curve.csv 2>/dev/null || true)
   # shellcheck disable=SC2086
   tar -czf "$1/fig5_runs.tgz" -C "$ROOT" $files
   ls -la "$1"

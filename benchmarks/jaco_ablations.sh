@@ -84,6 +84,7 @@ status() {
 start() {
   local spec c
   for c in "$@"; do flags_for "${c%%:*}" > /dev/null || exit 2; done
+  mkdir -p "$ROOT" && provenance > "$ROOT/provenance.txt"
   for spec in "$@"; do
     c=${spec%%:*}
     launch "$c" "$PYTHON selmo_mjx.py --env jaco --exp-name abl_$c --run-root $ROOT --total-episodes \
@@ -95,7 +96,7 @@ $(episodes_for "$spec") --stop-after-s $STOP_S --checkpoint-every 0 --checkpoint
 pack() {
   status > /dev/null
   mkdir -p "$1"
-    files=$(cd "$ROOT" && ls -d ./*.log ./*.cmd summary.json jaco__abl_*__*/events.* jaco__abl_*__*/config.json \
+    files=$(cd "$ROOT" && ls -d ./*.log ./*.cmd provenance.txt summary.json jaco__abl_*__*/events.* jaco__abl_*__*/config.json \
       jaco__abl_*__*/timeline.* jaco__abl_*__*/bank/manifest.json 2>/dev/null || true)
   # shellcheck disable=SC2086
   tar -czf "$1/ablations.tgz" -C "$ROOT" $files

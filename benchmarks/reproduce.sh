@@ -45,6 +45,8 @@ SELMO_ARGS=${SELMO_ARGS:-}
 RHPO_ARGS=${RHPO_ARGS:-}
 SACX_ARGS=${SACX_ARGS:-}
 BENCH_ARGS=${BENCH_ARGS:-}
+# shellcheck source=benchmarks/side_by_side.sh
+source benchmarks/side_by_side.sh  # provenance
 # Headless rendering for the videos: EGL on a machine with an NVIDIA driver (set osmesa on a CPU).
 if [ -z "${MUJOCO_GL:-}" ] && command -v nvidia-smi > /dev/null; then export MUJOCO_GL=egl; fi
 
@@ -59,15 +61,9 @@ log() { echo "[$(date +%T)] $*"; }
 newest() { { ls -td "$1/$2"__* 2>/dev/null || true; } | head -1; }
 
 # Date, commit, card and jax of the runs, beside them: what RESULTS.md states for each figure.
-provenance() {
+provenance_of() {
   mkdir -p "$RUN_ROOT"
-  {
-    echo "step: $1"
-    echo "date: $(date -u +%F)"
-    echo "commit: $(git describe --always --dirty 2>/dev/null || echo unknown)"
-    echo "card: $(nvidia-smi --query-gpu=name,driver_version --format=csv,noheader 2>/dev/null | head -1 || true)"
-    echo "jax: $($PYTHON -c 'import jax; print(jax.__version__, jax.devices()[0].device_kind)' 2>&1 | tail -1)"
-  } > "$RUN_ROOT/$1.provenance.txt"
+  { echo "step: $1"; provenance; } > "$RUN_ROOT/$1.provenance.txt"
   cat "$RUN_ROOT/$1.provenance.txt"
 }
 
@@ -89,19 +85,19 @@ selmo() {
 }
 
 fig3() {
-  provenance fig3
+  provenance_of fig3
   selmo op3 fig3 "charts/episode_length task/walk_forward_return task/walk_backward_return curiosity/reward_mean" \
     --capture-video --video-at-episodes 0 50000 100000 --video-best-on walk_forward walk_backward
 }
 
 fig4() {
-  provenance fig4
+  provenance_of fig4
   selmo jaco fig4 "task/reach_red_return task/move_red_return task/lift_red_return curiosity/reward_mean losses/model_loss" \
     --capture-video --video-best-on lift_red
 }
 
 fig5() {
-  provenance fig5
+  provenance_of fig5
   local bank=${BANK:-$(newest "$RUN_ROOT/fig4" jaco__selmo)}
   [ -n "$bank" ] || { echo "fig5: no JACO bank: run fig4 first or set BANK" >&2; exit 1; }
   local root=$RUN_ROOT/fig5 stamp phase skills
@@ -129,7 +125,7 @@ fig5() {
 }
 
 bench() {
-  provenance bench
+  provenance_of bench
   # shellcheck disable=SC2086
   $PYTHON benchmarks/benchmark.py $BENCH_ARGS
 }

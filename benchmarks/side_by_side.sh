@@ -1,6 +1,15 @@
 # shellcheck shell=bash
 # What jaco_ablations.sh and fig5_gpu.sh share (sourced, not run): runs side by side on one GPU, one
 # background process each, with $ROOT/NAME.{cmd,log,pid}. The sourcing script defines `status`.
+# reproduce.sh takes `provenance` from here too.
+
+# Date, commit, card and jax of the runs about to start: what RESULTS.md states for each.
+provenance() {
+  echo "date: $(date -u +%F)"
+  echo "commit: $(git describe --always --dirty 2>/dev/null || echo unknown)"
+  echo "card: $(nvidia-smi --query-gpu=name,driver_version --format=csv,noheader 2>/dev/null | head -1 || true)"
+  echo "jax: $($PYTHON -c 'import jax; print(jax.__version__, jax.devices()[0].device_kind)' 2>&1 | tail -1)"
+}
 
 # How many of the runs under $ROOT are still alive.
 running() {
