@@ -883,7 +883,7 @@ def evaluate_run(run_dir: str, args: Args) -> dict:
 
 
 def iterations_left(args: Args, episode_length: int, episodes: int, iterations: int) -> int:
-    """Iterations to --total-episodes (or --max-iterations) once episodes are full length (tqdm's ETA assumes this iteration's)."""
+    """Iterations to --total-episodes (or --max-iterations) at full-length episodes (tqdm's ETA assumes this one's)."""
     left = math.ceil(max(args.total_episodes - episodes, 0) * episode_length / (args.num_envs * args.traj_len))
     return min(left, max(args.max_iterations - iterations, 0)) if args.max_iterations else left
 

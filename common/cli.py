@@ -35,18 +35,19 @@ def check_flags(
         (unit_interval, lambda v: 0 <= v <= 1, "lie in [0, 1]"),
     ):
         for name in names:
-            if getattr(args, name) is not None and not ok(getattr(args, name)):
-                raise ValueError(f"--{name.replace('_', '-')} must {what}, got {getattr(args, name)}")
+            value = getattr(args, name)
+            if value is not None and not ok(value):
+                raise ValueError(f"--{name.replace('_', '-')} must {what}, got {value}")
 
 
 def check_fits(args: Any, large: str, *smalls: str) -> None:
     """A one-line ValueError for the first field of `smalls` of `args` that exceeds field `large` (a batch,
     or the trajectories of one collect, and the replay they come from or go into)."""
+    limit = getattr(args, large)
     for small in smalls:
-        if getattr(args, small) > getattr(args, large):
+        if getattr(args, small) > limit:
             raise ValueError(
-                f"{flag(small)} {getattr(args, small)} exceeds {flag(large)} {getattr(args, large)}: "
-                "lower the one or raise the other"
+                f"{flag(small)} {getattr(args, small)} exceeds {flag(large)} {limit}: lower the one or raise the other"
             )
 
 

@@ -50,11 +50,6 @@ def check_devices(requested: int, shares: Optional[Mapping[str, int]] = None, nu
     of what every device holds an equal part of) divides by D, D devices are visible, and D is 1
     where `num_seeds` seeds run side by side (vmapped on one device)."""
     count = num_devices(requested)
-    if num_seeds > 1 and count > 1:
-        raise ValueError(
-            f"--num-seeds {num_seeds} runs its seeds on one device; pass --num-devices 1 "
-            "(or one seed per process with --num-devices)"
-        )
     for flag, size in (shares or {}).items():
         if size % count:
             raise ValueError(
@@ -62,6 +57,11 @@ def check_devices(requested: int, shares: Optional[Mapping[str, int]] = None, nu
             )
     if count > jax.device_count():
         raise ValueError(f"--num-devices {count} but only {jax.device_count()} device(s) visible")
+    if num_seeds > 1 and count > 1:
+        raise ValueError(
+            f"--num-seeds {num_seeds} runs its seeds on one device; pass --num-devices 1 "
+            "(or one seed per process with --num-devices)"
+        )
     return count
 
 

@@ -1035,6 +1035,16 @@ def test_bank_round_trip_refusals_and_export(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # Bad input
 # ---------------------------------------------------------------------------------------------
+def test_seeds_side_by_side_are_refused_on_several_devices(monkeypatch):
+    from common import parallel
+
+    monkeypatch.setattr(parallel.jax, "device_count", lambda: 4)  # as on a host of 4 GPUs
+    with pytest.raises(ValueError, match="^--num-seeds 2 runs its seeds on one device; pass --num-devices 1"):
+        S.validate_args(S.Args(num_seeds=2, num_devices=2))
+    S.validate_args(S.Args(num_seeds=2, num_devices=1))
+    S.validate_args(S.Args(num_seeds=1, num_devices=2))
+
+
 def test_bad_input_is_one_clear_line(tmp_path):
     with pytest.raises(ValueError, match="--num-envs must be positive"):
         S.validate_args(S.Args(num_envs=-4))
